@@ -1,0 +1,131 @@
+"""`pointocc info`: parameters, multiply-accumulates and boundary shapes of a config.
+
+MACs are counted by running the model on the meta device (no memory, no arithmetic) under
+torch's FlopCounterMode: matrix multiplies, convolutions and attention products, each
+multiply-add counted once. Elementwise work, normalisation, interpolation and sampling are not
+counted. The projector is counted as the original runs it: the plane MLPs on every plane cell
+(this toolkit runs them on occupied cells only, which is exact and cheaper).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from pointocc_runtime.config import PLANES, PointOccConfig
+
+from .model import PointOcc
+
+PARTS = {
+    "projector": "lidar_tokenizer",
+    "backbone": "lidar_backbone",
+    "neck": "lidar_neck",
+    "head": "tpv_aggregator",
+}
+
+#: Point counts of a typical nuScenes input: key frame + 10 sweeps (occupancy), key frame (seg).
+DEFAULT_POINTS = {"occ": 250_000, "seg": 34_688}
+
+
+def parameter_counts(model: PointOcc) -> dict[str, int]:
+    counts = {
+        part: sum(p.numel() for p in getattr(model, attr).parameters())
+        for part, attr in PARTS.items()
+    }
+    return {"total": sum(counts.values()), **counts}
+
+
+def num_queries(config: PointOccConfig, num_points: int) -> int:
+    """Head queries per frame: every point (seg) or every coarse voxel (occ)."""
+    if config.task == "seg":
+        return num_points
+    x, y, z = config.occ_coarse_size
+    return x * y * z
+
+
+def mac_counts(config: PointOccConfig, num_points: int) -> dict[str, int]:
+    """Multiply-accumulates per part for one frame of `num_points` points."""
+    with torch.device("meta"):
+        model = PointOcc(config).eval()
+    inputs = [torch.empty(num_points, 10, device="meta")]
+    for p in PLANES:
+        u, v = config.plane_shape(p)
+        inputs += [
+            torch.empty(num_points, dtype=torch.long, device="meta"),
+            torch.empty(u * v, dtype=torch.long, device="meta"),  # every cell occupied
+        ]
+    queries = torch.empty(num_queries(config, num_points), 3, device="meta")
+    macs: dict[str, int] = {}
+
+    def counted(part: str, fn):
+        counter = FlopCounterMode(display=False)
+        with counter:
+            out = fn()
+        macs[part] = counter.get_total_flops() // 2
+        return out
+
+    with torch.no_grad():
+        planes = counted("projector", lambda: model.project(*inputs))
+        feats = counted("backbone", lambda: [model.lidar_backbone(x) for x in planes])
+        tpv = counted("neck", lambda: [model.lidar_neck(f) for f in feats])
+        counted("head", lambda: model.head(*tpv, queries))
+    return {"total": sum(macs.values()), **macs}
+
+
+def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[Any]]:
+    """Tensor shapes at every graph boundary; "M_hw" etc. are the occupied cells per plane."""
+    n, c, f = num_points, config.point_channels, config.neck_channels
+    q = num_queries(config, num_points)
+    shapes: dict[str, list[Any]] = {"projector.features": [n, 10]}
+    for p in PLANES:
+        shapes[f"projector.{p}_slot"] = [n]
+        shapes[f"projector.{p}_cells"] = [f"M_{p}"]
+    for p in PLANES:
+        shapes[f"projector.{p}"] = [1, c, *config.plane_shape(p)]
+    for p in PLANES:
+        for s, (u, v) in enumerate(config.stage_shapes(p)[1:], start=1):
+            shapes[f"backbone.{p}.stage{s}"] = [1, config.stage_dims[s], u, v]
+        shapes[f"backbone.{p}"] = [1, f, *config.tpv_shape(p)]
+    shapes["head.queries"] = [q, 3]
+    shapes["head.logits"] = [q, config.num_classes]
+    if config.task == "occ":
+        shapes["occupancy.coarse_logits"] = [config.num_classes, *config.occ_coarse_size]
+        shapes["occupancy.labels"] = list(config.occ_size)
+    else:
+        shapes["segmentation.labels"] = [n]
+    return shapes
+
+
+def info(config: PointOccConfig, num_points: int | None = None) -> dict[str, Any]:
+    """The `pointocc info --json` document: {"config", "params", "macs", "shapes"}."""
+    n = num_points or DEFAULT_POINTS[config.task]
+    with torch.device("meta"):
+        model = PointOcc(config)
+    return {
+        "config": config.to_dict(),
+        "params": parameter_counts(model),
+        "macs": mac_counts(config, n),
+        "shapes": boundary_shapes(config, n),
+    }
+
+
+def format_info(doc: dict[str, Any]) -> str:
+    """Human-readable tables of an `info` document."""
+    cfg = doc["config"]
+    n = doc["shapes"]["projector.features"][0]
+    q = doc["shapes"]["head.queries"][0]
+    lines = [
+        f"config {cfg['name']} ({cfg['task']}): partition {tuple(cfg['grid_size'])} "
+        f"(rho, phi, z), C = {cfg['point_channels']}, K = {cfg['groups']}",
+        f"counted at N = {n:,} points, Q = {q:,} head queries",
+        "",
+        f"{'part':<10} {'params':>12} {'GMAC':>10}",
+    ]
+    for part in ("projector", "backbone", "neck", "head", "total"):
+        lines.append(f"{part:<10} {doc['params'][part]:>12,} {doc['macs'][part] / 1e9:>10.2f}")
+    lines += ["", "shapes at the graph boundaries:"]
+    for name, shape in doc["shapes"].items():
+        lines.append(f"  {name:<28} {list(shape)}")
+    return "\n".join(lines)

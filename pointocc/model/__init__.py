@@ -1,0 +1,35 @@
+"""The PyTorch PointOcc model, one concept per file: projector, swin, neck, head, pointocc."""
+
+from .head import TPVHead
+from .neck import FPN
+from .pointocc import (
+    DEFAULT_QUERY_CHUNK,
+    CheckpointError,
+    PointOcc,
+    load_checkpoint,
+    occupancy_labels,
+    projector_inputs,
+    save_checkpoint,
+    upsample_slabs,
+)
+from .projector import Projector, group_max
+from .swin import Swin, WeightsError, convert_imagenet_swin, load_imagenet_swin
+
+__all__ = [
+    "DEFAULT_QUERY_CHUNK",
+    "FPN",
+    "CheckpointError",
+    "PointOcc",
+    "Projector",
+    "Swin",
+    "TPVHead",
+    "WeightsError",
+    "convert_imagenet_swin",
+    "group_max",
+    "load_checkpoint",
+    "load_imagenet_swin",
+    "occupancy_labels",
+    "projector_inputs",
+    "save_checkpoint",
+    "upsample_slabs",
+]

@@ -1,0 +1,64 @@
+"""The TPV head: sample the three planes at each query, sum, and decode to class logits.
+
+Per frame, each TPV plane is upsampled x2 (bilinear, align_corners=False) to the partition
+(`upsample`). Per query chunk, a query at continuous cell coordinates (q_rho, q_phi, q_z) samples
+HW at (rho, phi), WD at (phi, z) and DH at (z, rho) with bilinear grid_sample, border padding,
+align_corners=False; the three features are summed and decoded (`sample` + `decode`). Plane pixel
+[i, j] is sampled exactly at the query (i + 0.5, j + 0.5) of its two axes.
+
+State-dict names follow the original `tpv_aggregator` (decoder.{0,2}, classifier).
+"""
+
+from __future__ import annotations
+
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pointocc_runtime.config import PLANE_AXES, PLANES, PointOccConfig
+
+
+class TPVHead(nn.Module):
+    def __init__(self, config: PointOccConfig):
+        super().__init__()
+        self.config = config
+        f, hidden = config.neck_channels, config.head_hidden
+        self.decoder = nn.Sequential(nn.Linear(f, hidden), nn.Softplus(), nn.Linear(hidden, f))
+        self.classifier = nn.Linear(f, config.num_classes)
+
+    def upsample(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """TPV planes (1, F, ceil(U/2), ceil(V/2)) -> (1, F, U, V) at the partition size."""
+        return tuple(
+            F.interpolate(x, size=self.config.plane_shape(p), mode="bilinear", align_corners=False)
+            for p, x in zip(PLANES, (hw, wd, dh))
+        )
+
+    def sample(self, planes: tuple[Tensor, Tensor, Tensor], queries: Tensor) -> Tensor:
+        """Sum of the three planes' bilinear samples at the queries.
+
+        Args:
+            planes: upsampled hw, wd, dh, each (1, F, U, V).
+            queries: (Q, 3) continuous (rho, phi, z) cell coordinates.
+
+        Returns:
+            (Q, F) fused features.
+        """
+        size = queries.new_tensor(self.config.grid_size)  # (3,)
+        norm = queries / size * 2 - 1  # (Q, 3) in [-1, 1]
+        fused = None
+        for p, plane in zip(PLANES, planes):
+            a, b, _ = PLANE_AXES[p]
+            # grid_sample's grid is (x, y) = (last axis, first axis) of the plane
+            grid = norm[:, [b, a]].reshape(1, 1, -1, 2)  # (1, 1, Q, 2)
+            s = F.grid_sample(
+                plane, grid, mode="bilinear", padding_mode="border", align_corners=False
+            )  # (1, F, 1, Q)
+            fused = s if fused is None else fused + s
+        return fused[0, :, 0].t()  # (Q, F)
+
+    def decode(self, fused: Tensor) -> Tensor:
+        """(Q, F) -> (Q, num_classes) logits."""
+        return self.classifier(self.decoder(fused))
+
+    def forward(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
+        """TPV planes + queries (Q, 3) -> logits (Q, num_classes)."""
+        return self.decode(self.sample(self.upsample(hw, wd, dh), queries))

@@ -1,0 +1,208 @@
+"""PointOcc: projector -> shared Swin-T + FPN on each plane -> TPV head.
+
+The three stages are the three deployment graphs:
+    project(features, slots)      -> hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho)
+    encode(hw, wd, dh)            -> TPV planes at half the partition, (1, F, ., .) each
+    head(hw, wd, dh, queries)     -> logits (Q, num_classes)
+Top-level attribute names are the original's (lidar_tokenizer, lidar_backbone, lidar_neck,
+tpv_aggregator), so its checkpoints load with strict=True.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pointocc_runtime.config import PLANES, PointOccConfig
+from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
+
+from .head import TPVHead
+from .neck import FPN
+from .projector import Projector
+from .swin import Swin
+
+#: Default number of queries per head call: bounds the head's peak memory (about 1.5 KB a query
+#: for the paper's widths) without making the per-call overhead visible.
+DEFAULT_QUERY_CHUNK = 65_536
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit the model; the message says which keys and how to fix it."""
+
+
+class PointOcc(nn.Module):
+    def __init__(self, config: PointOccConfig):
+        super().__init__()
+        self.config = config
+        self.lidar_tokenizer = Projector(config)
+        self.lidar_backbone = Swin(config)
+        self.lidar_neck = FPN(config)
+        self.tpv_aggregator = TPVHead(config)
+
+    # -- the three stages ----------------------------------------------------------------------
+
+    def project(self, features: Tensor, *slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(N, 10) features + (hw_slot, hw_cells, wd_slot, wd_cells, dh_slot, dh_cells)."""
+        return self.lidar_tokenizer(features, *slots)
+
+    def encode(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Each plane through the same Swin-T and FPN, separately, at its own size."""
+        return tuple(self.lidar_neck(self.lidar_backbone(x)) for x in (hw, wd, dh))
+
+    def head(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
+        return self.tpv_aggregator(hw, wd, dh, queries)
+
+    # -- whole-frame helpers -------------------------------------------------------------------
+
+    def tpv(self, prepared: PreparedPoints) -> tuple[Tensor, Tensor, Tensor]:
+        """Prepared points -> the three TPV planes after the neck."""
+        return self.encode(*self.project(*projector_inputs(prepared, self.device)))
+
+    def point_logits(self, prepared: PreparedPoints, chunk: int = DEFAULT_QUERY_CHUNK) -> Tensor:
+        """Segmentation: (N, num_classes) logits at the points' own positions."""
+        queries = torch.from_numpy(prepared.queries).to(self.device)
+        return self.query_logits(self.tpv(prepared), queries, chunk)
+
+    def query_logits(
+        self, tpv: tuple[Tensor, Tensor, Tensor], queries: Tensor, chunk: int = DEFAULT_QUERY_CHUNK
+    ) -> Tensor:
+        """Logits (Q, num_classes) for any queries (Q, 3), answered chunk by chunk.
+
+        The planes are upsampled once; each chunk only samples and decodes.
+        """
+        head = self.tpv_aggregator
+        planes = head.upsample(*tpv)
+        parts = [head.decode(head.sample(planes, q)) for q in queries.split(chunk)]
+        return torch.cat(parts)
+
+    def occupancy_logits(
+        self, tpv: tuple[Tensor, Tensor, Tensor], chunk: int = DEFAULT_QUERY_CHUNK
+    ) -> Tensor:
+        """Coarse occupancy logits (num_classes, X/r, Y/r, Z/r), e.g. (17, 256, 256, 20)."""
+        queries = torch.from_numpy(occupancy_queries(self.config)).to(self.device)
+        logits = self.query_logits(tpv, queries, chunk)  # (Q, classes)
+        return logits.t().reshape(self.config.num_classes, *self.config.occ_coarse_size)
+
+    def forward(self, points: np.ndarray) -> Tensor:
+        """Raw points [N, 4|5] -> (N, classes) point logits (seg) or coarse occupancy logits."""
+        prepared = prepare_points(points, self.config)
+        if self.config.task == "seg":
+            return self.point_logits(prepared)
+        return self.occupancy_logits(self.tpv(prepared))
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def load_original(self, source: str | Mapping[str, Tensor]) -> None:
+        """Load a checkpoint of the authors' code (or this toolkit's) with strict=True.
+
+        Accepts a path or a loaded object: a dict with `state_dict` (the original's files) or a
+        bare state dict, with or without DDP's `module.` prefix.
+        """
+        state = _read_state(source)
+        try:
+            self.load_state_dict(state, strict=True)
+        except RuntimeError as err:
+            raise CheckpointError(
+                f"checkpoint does not fit config {self.config.name!r}: {err}\n"
+                "Check that the config matches the one the checkpoint was trained with "
+                "(e.g. 'occ' has C = 128, K = 8; 'seg' has C = 256, K = 16)."
+            ) from None
+
+
+def _read_state(source: str | Mapping[str, Tensor]) -> dict[str, Tensor]:
+    if isinstance(source, (str, os.PathLike)):
+        source = torch.load(source, map_location="cpu", weights_only=True)
+    if "state_dict" in source and isinstance(source["state_dict"], Mapping):
+        source = source["state_dict"]
+    state = dict(source)
+    if state and all(k.startswith("module.") for k in state):
+        state = {k[len("module.") :]: v for k, v in state.items()}
+    return state
+
+
+def save_checkpoint(model: PointOcc, path: str, **extra) -> None:
+    """Write {state_dict, config JSON, extra} atomically (temporary file, then rename)."""
+    payload = {"state_dict": model.state_dict(), "config": model.config.to_json(), **extra}
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".pt")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str, config: PointOccConfig | None = None) -> PointOcc:
+    """Build a model from a checkpoint of this toolkit (config inside) or of the original code
+    (pass its config)."""
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if config is None:
+        if "config" not in payload:
+            raise CheckpointError(
+                f"{path} holds no config (a checkpoint of the original code?); "
+                "pass the config it was trained with, e.g. --config occ"
+            )
+        config = PointOccConfig.from_json(payload["config"])
+    model = PointOcc(config)
+    model.load_original(payload)
+    return model
+
+
+def projector_inputs(prepared: PreparedPoints, device: torch.device | str = "cpu") -> list[Tensor]:
+    """PreparedPoints -> [features, hw_slot, hw_cells, wd_slot, wd_cells, dh_slot, dh_cells]."""
+    out = [torch.from_numpy(prepared.features)]
+    for p in PLANES:
+        out += [
+            torch.from_numpy(prepared.slots[p].point_slot),
+            torch.from_numpy(prepared.slots[p].cells),
+        ]
+    return [t.to(device) for t in out]
+
+
+# -- occupancy output ------------------------------------------------------------------------
+
+
+def upsample_slabs(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Iterator[tuple[int, Tensor]]:
+    """Trilinear upsampling (align_corners=False) of (K, X, Y, Z) logits, slab by slab along x.
+
+    Each slab of `slab` coarse x-planes is interpolated with one plane of halo on each side and
+    cropped, which gives exactly the values of the whole-volume interpolation while never holding
+    more than (K, ratio * (slab + 2), ratio * Y, ratio * Z) floats.
+
+    Yields:
+        (x0, logits (K, ratio * slab', ratio * Y, ratio * Z)) with x0 the first fine x index.
+    """
+    k, nx, ny, nz = coarse.shape
+    for a in range(0, nx, slab):
+        b = min(a + slab, nx)
+        lo, hi = max(a - 1, 0), min(b + 1, nx)
+        part = coarse[None, :, lo:hi]  # (1, K, hi-lo, Y, Z)
+        fine = F.interpolate(
+            part,
+            size=(ratio * (hi - lo), ratio * ny, ratio * nz),
+            mode="trilinear",
+            align_corners=False,
+        )[0]  # (K, r*(hi-lo), r*Y, r*Z)
+        start = ratio * (a - lo)
+        yield ratio * a, fine[:, start : start + ratio * (b - a)]
+
+
+def occupancy_labels(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Tensor:
+    """Coarse logits (K, X, Y, Z) -> uint8 labels (ratio X, ratio Y, ratio Z), streamed."""
+    k, nx, ny, nz = coarse.shape
+    out = torch.empty(ratio * nx, ratio * ny, ratio * nz, dtype=torch.uint8)
+    for x0, fine in upsample_slabs(coarse, ratio, slab):
+        out[x0 : x0 + fine.shape[1]] = fine.argmax(0).to(torch.uint8).cpu()
+    return out

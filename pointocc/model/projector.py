@@ -1,0 +1,115 @@
+"""The LiDAR projector: points -> three cylindrical planes by spatial group pooling.
+
+State-dict names follow the original `lidar_tokenizer` (mlp_xy / mlp_yz / mlp_zx are the HW / WD /
+DH plane MLPs), so the original checkpoints load unchanged.
+
+Pooling is a scatter-max from points straight into (occupied plane cell, group) slots whose indices
+come from `pointocc_runtime.preprocess` (see its docstring for the layout); no 3-D voxel grid and
+no dense (cell x group x C) buffer exist. Because max is associative this equals the original's
+voxel max followed by its sparse max-pool. The plane MLP runs on occupied cells only; every empty
+cell's input is all zeros, so its output is the one vector mlp(0), broadcast.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from pointocc_runtime.config import PLANES, PointOccConfig
+
+#: Plane name -> the original's attribute name of its MLP.
+PLANE_MLP_NAMES = {"hw": "mlp_xy", "wd": "mlp_yz", "dh": "mlp_zx"}
+
+
+def point_mlp(in_channels: int, out_channels: int) -> nn.Sequential:
+    """BN, Linear 64, BN, ReLU, Linear 128, BN, ReLU, Linear 256, BN, ReLU, Linear C.
+
+    Every BatchNorm normalises with the statistics of the current sweep, at inference too (the
+    original keeps no running statistics). No activation at the end: features may be negative.
+    """
+    bn = lambda n: nn.BatchNorm1d(n, track_running_stats=False)  # noqa: E731
+    return nn.Sequential(
+        bn(in_channels),                                    # 0
+        nn.Linear(in_channels, 64), bn(64), nn.ReLU(),      # 1, 2, 3
+        nn.Linear(64, 128), bn(128), nn.ReLU(),             # 4, 5, 6
+        nn.Linear(128, 256), bn(256), nn.ReLU(),            # 7, 8, 9
+        nn.Linear(256, out_channels),                       # 10
+    )  # fmt: skip
+
+
+def group_max(
+    features: Tensor, point_slot: Tensor, num_cells: int, groups: int, zero_floor: bool
+) -> Tensor:
+    """Scatter-max point features into (occupied cell, group) slots.
+
+    Args:
+        features: (N, C) point features.
+        point_slot: (N,) int64 slot per point in [0, num_cells * groups]; the last value is the
+            sink for points that fall into no group.
+        num_cells: M, the number of occupied plane cells.
+        groups: K.
+        zero_floor: if True a slot holds max(0, max_i f_i) (the original's spconv path for large
+            windows), else the true max. A slot without points holds 0 either way.
+
+    Returns:
+        (M, K * C), group-major channels (index g * C + c).
+    """
+    n, c = features.shape
+    buffer = features.new_zeros(num_cells * groups + 1, c)  # (M*K + 1, C), last row = sink
+    index = point_slot.unsqueeze(1).expand(n, c)  # (N, C)
+    pooled = buffer.scatter_reduce(0, index, features, reduce="amax", include_self=zero_floor)
+    return pooled[: num_cells * groups].reshape(num_cells, groups * c)  # (M, K*C)
+
+
+class Projector(nn.Module):
+    """Point MLP + spatial group pooling + per-plane MLPs (the future projector.onnx)."""
+
+    def __init__(self, config: PointOccConfig):
+        super().__init__()
+        self.config = config
+        c, k = config.point_channels, config.groups
+        self.point_mlp = point_mlp(10, c)
+        for plane in PLANES:
+            mlp = nn.Sequential(nn.Linear(k * c, c), nn.ReLU(), nn.Linear(c, c))
+            self.add_module(PLANE_MLP_NAMES[plane], mlp)
+
+    def plane_mlp(self, plane: str) -> nn.Sequential:
+        return getattr(self, PLANE_MLP_NAMES[plane])
+
+    def forward(
+        self,
+        features: Tensor,
+        hw_slot: Tensor,
+        hw_cells: Tensor,
+        wd_slot: Tensor,
+        wd_cells: Tensor,
+        dh_slot: Tensor,
+        dh_cells: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """One sweep's points -> the three planes.
+
+        Args:
+            features: (N, 10) float32 point features (`prepare_points`), N >= 2, the real count.
+            {hw,wd,dh}_slot: (N,) int64 pooling slots of each plane.
+            {hw,wd,dh}_cells: (M_p,) int64 occupied flat cells of each plane, ascending.
+
+        Returns:
+            hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho).
+        """
+        f = self.point_mlp(features)  # (N, C)
+        slots = {"hw": (hw_slot, hw_cells), "wd": (wd_slot, wd_cells), "dh": (dh_slot, dh_cells)}
+        return tuple(self._plane(f, plane, *slots[plane]) for plane in PLANES)
+
+    def _plane(self, f: Tensor, plane: str, point_slot: Tensor, cells: Tensor) -> Tensor:
+        cfg = self.config
+        u, v = cfg.plane_shape(plane)
+        c, k = cfg.point_channels, cfg.groups
+        zero_floor = cfg.pool_zero_floor[PLANES.index(plane)]
+        mlp = self.plane_mlp(plane)
+        grouped = group_max(f, point_slot, cells.shape[0], k, zero_floor)  # (M, K*C)
+        occupied = mlp(grouped)  # (M, C)
+        empty = mlp(f.new_zeros(1, k * c))  # (1, C): every empty cell's output
+        plane_cells = empty.expand(u * v, c).index_put((cells,), occupied)  # (U*V, C)
+        return plane_cells.t().reshape(1, c, u, v)  # (1, C, U, V)
+
+
+__all__ = ["PLANE_MLP_NAMES", "Projector", "group_max", "point_mlp"]

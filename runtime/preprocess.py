@@ -1,0 +1,190 @@
+"""Point preprocessing: raw LiDAR points -> the projector's inputs and the head's queries.
+
+Written once, in numpy, and used by both the deployed pipeline and the PyTorch model, so the two
+always see identical integer indices (float-to-cell rounding can never differ between them).
+
+All index bookkeeping happens here, on the host: onnxruntime's Unique is slow, and integer index
+maths inside an exported graph is where exporters go wrong (SPEC 13).
+
+Slot layout, per plane p with kept axes (a, b) of sizes (U, V) and pooled axis c:
+    flat cell   = i_a * V + i_b                     in [0, U * V)
+    group       = i_c // (size_c // K)              in [0, K), or >= K: in no group (dropped)
+    cells       = sorted unique flat cells that hold at least one grouped point   [M]
+    point_slot  = rank(flat cell in cells) * K + group, or M * K for a dropped point   [N]
+so a buffer of M * K + 1 rows receives a scatter-max of the points, row M * K (the sink) is
+discarded, and rows reshape to (M, K * C) with the group-major channel order of the original
+(channel = g * C + c). The plane MLP then runs on the M occupied cells only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import PLANE_AXES, PLANES, PointOccConfig
+
+#: Points are clipped into [min, max - CLIP_EPS] before binning (the original's margin).
+CLIP_EPS = 1e-3
+FEATURES = 10
+
+
+class PointsError(ValueError):
+    """Input points that cannot be used; the message says what was expected and what was found."""
+
+
+@dataclass(frozen=True)
+class PlaneSlots:
+    """Scatter targets of one plane (see the module docstring for the layout).
+
+    Attributes:
+        point_slot: int64 [N], each point's row in the (M * K + 1)-row pooling buffer.
+        cells: int64 [M], the occupied flat plane cells, ascending.
+    """
+
+    point_slot: np.ndarray
+    cells: np.ndarray
+
+
+@dataclass(frozen=True)
+class PreparedPoints:
+    """Everything the model needs from one sweep.
+
+    Attributes:
+        features: float32 [N, 10] = [rho - rho_c, phi - phi_c, z - z_c, rho, phi, z, x, y,
+            intensity, e], (rho_c, phi_c, z_c) the centre of the point's cell.
+        cell: int64 [N, 3], the point's (rho, phi, z) cell after clipping into the range.
+        queries: float32 [N, 3], continuous (rho, phi, z) cell coordinates for the head.
+        slots: plane name -> PlaneSlots.
+    """
+
+    features: np.ndarray
+    cell: np.ndarray
+    queries: np.ndarray
+    slots: dict[str, PlaneSlots]
+
+    @property
+    def num_points(self) -> int:
+        return int(self.features.shape[0])
+
+
+def check_points(points: np.ndarray) -> np.ndarray:
+    """Validate raw points and return them as float32 [N, 5] (a 4-column input gets e = 0).
+
+    Args:
+        points: [N, 4] (x, y, z, intensity) or [N, 5] (x, y, z, intensity, e) of a float dtype.
+
+    Raises:
+        PointsError: wrong type, rank, column count or dtype, no points, or non-finite values.
+    """
+    if not isinstance(points, np.ndarray):
+        raise PointsError(f"points must be a numpy array, got {type(points).__name__}")
+    if points.ndim != 2 or points.shape[1] not in (4, 5):
+        raise PointsError(
+            f"points must have shape [N, 4] (x, y, z, intensity) or [N, 5] (+ ring or time lag), "
+            f"got shape {list(points.shape)}"
+        )
+    if not np.issubdtype(points.dtype, np.floating):
+        raise PointsError(
+            f"points must be floating point (float32 or float64), got dtype {points.dtype}; "
+            "integer arrays are refused because they are usually a mis-read file"
+        )
+    if points.shape[0] == 0:
+        raise PointsError("points is empty (N = 0); PointOcc needs at least 2 points")
+    if points.shape[0] < 2:
+        raise PointsError(
+            "points has 1 row; the point MLP normalises with batch statistics over the sweep "
+            "and needs at least 2 points"
+        )
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise PointsError(
+            f"{int(bad.sum())} of {points.shape[0]} points hold NaN or Inf; drop them first "
+            "(pointocc_runtime.drop_non_finite) or fix the reader"
+        )
+    out = np.zeros((points.shape[0], 5), np.float32)
+    out[:, : points.shape[1]] = points
+    return out
+
+
+def drop_non_finite(points: np.ndarray) -> tuple[np.ndarray, int]:
+    """Remove rows holding NaN or Inf; returns (kept rows, number dropped)."""
+    keep = np.isfinite(points).all(axis=1)
+    return points[keep], int((~keep).sum())
+
+
+def cylindrical(xyz: np.ndarray) -> np.ndarray:
+    """Cartesian [N, 3] -> (rho, phi, z) [N, 3] in float64."""
+    xyz = xyz.astype(np.float64)
+    rho = np.sqrt(xyz[:, 0] ** 2 + xyz[:, 1] ** 2)
+    phi = np.arctan2(xyz[:, 1], xyz[:, 0])
+    return np.stack([rho, phi, xyz[:, 2]], axis=1)
+
+
+def to_cell_units(polar: np.ndarray, config: PointOccConfig) -> np.ndarray:
+    """Cylindrical [N, 3] -> continuous cell coordinates [N, 3] (float64), clipped into range.
+
+    Cell i spans [i, i + 1); values outside the range land in the border cells.
+    """
+    lo = np.asarray(config.range_min, np.float64)
+    hi = np.asarray(config.range_max, np.float64)
+    cell = np.asarray(config.cell_size, np.float64)
+    return (np.clip(polar, lo, hi - CLIP_EPS) - lo) / cell
+
+
+def prepare_points(points: np.ndarray, config: PointOccConfig) -> PreparedPoints:
+    """Raw points -> features, cell indices, head queries and per-plane scatter slots.
+
+    Args:
+        points: float [N, 4] or [N, 5] in the LiDAR frame (x right, y forward, z up).
+        config: the model's config (its partition and groups).
+
+    Returns:
+        PreparedPoints with N rows, in the order of the input.
+    """
+    pts = check_points(points)
+    polar = cylindrical(pts[:, :3])  # (N, 3) float64, raw (unclipped)
+    units = to_cell_units(polar, config)  # (N, 3) float64
+    cell = np.floor(units).astype(np.int64)  # (N, 3)
+    lo = np.asarray(config.range_min, np.float64)
+    centre = (cell + 0.5) * np.asarray(config.cell_size, np.float64) + lo  # (N, 3)
+    features = np.concatenate(
+        [polar - centre, polar, pts[:, :2].astype(np.float64), pts[:, 3:5].astype(np.float64)],
+        axis=1,
+    ).astype(np.float32)  # (N, 10)
+    slots = {p: plane_slots(cell, p, config) for p in PLANES}
+    return PreparedPoints(features, cell, units.astype(np.float32), slots)
+
+
+def plane_slots(cell: np.ndarray, plane: str, config: PointOccConfig) -> PlaneSlots:
+    """Scatter slots of one plane from the points' (rho, phi, z) cells [N, 3]."""
+    a, b, pooled = PLANE_AXES[plane]
+    size_u, size_v = config.grid_size[a], config.grid_size[b]
+    k = config.groups
+    flat = cell[:, a] * size_v + cell[:, b]  # (N,)
+    group = cell[:, pooled] // config.group_size(pooled)  # (N,)
+    grouped = group < k  # False only for the dropped remainder cells
+    occupied = np.zeros(size_u * size_v, dtype=bool)
+    occupied[flat[grouped]] = True
+    cells = np.flatnonzero(occupied).astype(np.int64)  # (M,) ascending
+    rank = np.cumsum(occupied, dtype=np.int64) - 1  # flat cell -> its row among the occupied
+    point_slot = np.full(cell.shape[0], cells.shape[0] * k, dtype=np.int64)  # sink by default
+    point_slot[grouped] = rank[flat[grouped]] * k + group[grouped]
+    return PlaneSlots(point_slot, cells)
+
+
+def occupancy_queries(config: PointOccConfig) -> np.ndarray:
+    """Centres of the coarse occupancy grid as continuous cylindrical cell coordinates.
+
+    Returns:
+        float32 [X * Y * Z, 3] (rho, phi, z) in cell units, C order over the coarse grid
+        (x slowest, z fastest); e.g. 256 * 256 * 20 = 1,310,720 rows for OpenOccupancy.
+    """
+    lo = np.asarray(config.occ_range[:3], np.float64)
+    hi = np.asarray(config.occ_range[3:], np.float64)
+    size = np.asarray(config.occ_coarse_size)
+    voxel = (hi - lo) / size
+    axes = [(np.arange(n) + 0.5) * v + m for n, v, m in zip(size, voxel, lo)]
+    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+    xyz = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # (Q, 3)
+    return to_cell_units(cylindrical(xyz), config).astype(np.float32)

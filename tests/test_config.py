@@ -1,0 +1,72 @@
+"""Configs: presets, JSON round trip, size checks, and the original's parameter counts."""
+
+import json
+
+import pytest
+
+from pointocc_runtime.config import PRESETS, ConfigError, PointOccConfig, get_config
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_json_round_trip_is_identity(name):
+    config = get_config(name)
+    text = config.to_json()
+    assert PointOccConfig.from_json(text) == config
+    assert json.loads(text)["name"] == name
+
+
+def test_paper_presets_match_the_spec():
+    occ, seg = get_config("occ"), get_config("seg")
+    assert occ.grid_size == seg.grid_size == (480, 360, 32)
+    assert (occ.point_channels, occ.groups) == (128, 8)
+    assert (seg.point_channels, seg.groups) == (256, 16)
+    # group sizes: occupancy z 4, rho 60, phi 45; segmentation z 2, rho 30, phi int(360/16) = 22
+    assert [occ.group_size(a) for a in (2, 0, 1)] == [4, 60, 45]
+    assert [seg.group_size(a) for a in (2, 0, 1)] == [2, 30, 22]
+    # spconv's zero floor for windows of more than 32 cells: occupancy WD (60) and DH (45) only
+    assert occ.pool_zero_floor == (False, True, True)
+    assert seg.pool_zero_floor == (False, False, False)
+    assert get_config("occ-s").grid_size == (240, 180, 16)
+    assert get_config("occ-t").grid_size == (120, 90, 8)
+    assert occ.occ_coarse_size == (256, 256, 20)
+
+
+def test_derived_plane_and_stage_shapes():
+    occ = get_config("occ")
+    assert occ.plane_shape("hw") == (480, 360)
+    assert occ.plane_shape("wd") == (360, 32)
+    assert occ.plane_shape("dh") == (32, 480)
+    assert occ.stage_shapes("wd") == [(360, 32), (180, 16), (90, 8), (45, 4)]
+    assert occ.stage_shapes("dh") == [(32, 480), (16, 240), (8, 120), (4, 60)]
+    assert occ.tpv_shape("hw") == (240, 180)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"grid_size": (481, 360, 32)}, "odd"),
+        ({"task": "detection"}, "task"),
+        ({"group_remainder": "error", "groups": 16}, "not divisible by groups"),
+        ({"num_heads": (5, 6, 12, 24)}, "not divisible by its 5 heads"),
+        ({"range_max": (0.0, 3.0, 3.0)}, "must exceed"),
+        ({"num_classes": 20}, "class names"),
+        ({"groups": 33}, "groups = 33"),
+    ],
+)
+def test_bad_sizes_are_rejected_with_a_reason(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        get_config("occ").replace(**changes)
+
+
+def test_unknown_preset_and_unknown_field_errors_name_the_fix():
+    with pytest.raises(ConfigError, match="choose one of occ"):
+        get_config("occ-xl")
+    data = get_config("occ").to_dict()
+    data["future_field"] = 1
+    with pytest.raises(ConfigError, match="upgrade"):
+        PointOccConfig.from_dict(data)
+
+
+def test_config_is_frozen():
+    with pytest.raises(AttributeError):
+        get_config("occ").groups = 4
