@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from pointocc_runtime.config import PRESETS, ConfigError, get_config
@@ -38,6 +39,101 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_points(args: argparse.Namespace):
+    from pointocc_runtime.io import read_points
+    from pointocc_runtime.synthetic import toy_sweep
+
+    if args.points is None:
+        print("no --points given: using a generated 30,000-point sweep", file=sys.stderr)
+        return toy_sweep(30_000, seed=0)
+    return read_points(args.points, args.format)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from pointocc_export.exporter import export_model
+    from pointocc_export.weights import build_model
+
+    config = get_config(args.config)
+    if not args.checkpoint:
+        print(
+            f"WARNING: no --checkpoint: exporting FRESH RANDOM WEIGHTS (seed {args.seed}). "
+            "The graphs are real, their predictions are meaningless.",
+            file=sys.stderr,
+        )
+    model, weights = build_model(config, args.checkpoint, args.seed)
+    manifest = export_model(
+        model,
+        args.out,
+        opset=args.opset,
+        chunk=args.chunk,
+        static_head=args.static_head,
+        weights=weights,
+    )
+    print(f"wrote {args.out} (peak RSS {manifest['export_peak_rss_mb']:.0f} MB)")
+    return 0
+
+
+def _cmd_infer(args: argparse.Namespace) -> int:
+    from pointocc_runtime.io import save_labels
+    from pointocc_runtime.pipeline import Pipeline
+
+    pipeline = Pipeline.from_dir(args.model, threads=args.threads)
+    points = _load_points(args)
+    extra = {}
+    if args.task == "seg":
+        labels, logits = pipeline.segment(points, return_logits=True)
+        if args.logits:
+            extra["logits"] = logits
+    else:
+        labels, coarse = pipeline.occupancy(points, return_coarse=True)
+        if args.logits:
+            extra["coarse_logits"] = coarse
+    save_labels(args.out, labels, **extra)
+    times = "  ".join(f"{k} {v:.0f} ms" for k, v in pipeline.timings.items())
+    print(f"{len(points):,} points -> {args.out} {list(labels.shape)} uint8   {times}")
+    return 0
+
+
+def _cmd_parity(args: argparse.Namespace) -> int:
+    from pointocc_export.parity import format_parity, parity
+    from pointocc_export.weights import model_for_dir
+
+    model = model_for_dir(args.model, args.checkpoint)
+    points = _load_points(args)
+    log = (lambda s: print(s, file=sys.stderr)) if args.json else print
+    doc = parity(model, args.model, points, repeats=args.repeats, log=log)
+    print(json.dumps(doc, indent=2) if args.json else format_parity(doc))
+    return 0 if doc["passed"] else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from pointocc_runtime.bench import bench, format_bench
+    from pointocc_runtime.pipeline import Pipeline
+
+    pipeline = Pipeline.from_dir(args.model, threads=args.threads)
+    points = _load_points(args)
+    torch_frame = None
+    if args.torch:
+        from pointocc_export.timing import torch_frame_timer
+        from pointocc_export.weights import model_for_dir
+
+        torch_frame = torch_frame_timer(model_for_dir(args.model, args.checkpoint), points)
+    log = (lambda s: print(s, file=sys.stderr)) if args.json else print
+    doc = bench(pipeline, points, runs=args.runs, torch_frame=torch_frame, log=log)
+    print(json.dumps(doc, indent=2) if args.json else format_bench(doc))
+    return 0
+
+
+def _add_points(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--points", default=None, help="point file (default: a generated sweep)")
+    p.add_argument(
+        "--format",
+        default=None,
+        choices=["nuscenes", "kitti", "npy"],
+        help="point file format (default: by extension: .pcd.bin, .bin, .npy)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pointocc", description="PointOcc: faithful PyTorch model, ONNX export and runtime."
@@ -66,6 +162,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("export", help="export the three ONNX graphs into a model directory")
+    p.add_argument("--config", required=True, help=f"preset name ({names})")
+    p.add_argument("--checkpoint", default=None, help="weights (default: fresh, with a warning)")
+    p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
+    p.add_argument("--opset", type=int, default=18, help="ai.onnx opset, 18 (default) to 20")
+    p.add_argument("--chunk", type=int, default=65_536, help="queries per head call")
+    p.add_argument("--static-head", action="store_true", help="head with a fixed query count")
+    p.add_argument("--seed", type=int, default=0, help="seed of fresh weights")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("infer", help="run a model directory on a point file (no torch)")
+    p.add_argument("--model", required=True, help="model directory")
+    _add_points(p)
+    p.add_argument("--task", required=True, choices=["seg", "occ"])
+    p.add_argument("--out", required=True, help=".bin (lidarseg submission), .npy or .npz")
+    p.add_argument("--logits", action="store_true", help="also store logits (.npz only)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.set_defaults(func=_cmd_infer)
+
+    p = sub.add_parser("parity", help="PyTorch vs the ONNX pipeline, per graph and end to end")
+    p.add_argument("--model", required=True, help="model directory")
+    _add_points(p)
+    p.add_argument("--checkpoint", default=None, help="weights the directory was exported from")
+    p.add_argument("--repeats", type=int, default=5, help="onnxruntime runs for determinism")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_parity)
+
+    p = sub.add_parser("bench", help="per-stage latency of the ONNX pipeline")
+    p.add_argument("--model", required=True, help="model directory")
+    _add_points(p)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--torch", action="store_true", help="time PyTorch eager alternately")
+    p.add_argument("--checkpoint", default=None, help="weights for --torch")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_bench)
     return parser
 
 
@@ -73,8 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, PointsError, FileNotFoundError, ValueError) as err:
-        print(f"pointocc {args.command}: error: {err}", file=sys.stderr)
+    except (ConfigError, PointsError, FileNotFoundError, ValueError, RuntimeError) as err:
+        if os.environ.get("POINTOCC_DEBUG"):
+            raise
+        first, *rest = str(err).splitlines() or [type(err).__name__]
+        print(f"pointocc {args.command}: error: {first}", file=sys.stderr)
+        for line in rest:
+            print(f"  {line.strip()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"pointocc {args.command}: interrupted", file=sys.stderr)

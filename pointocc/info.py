@@ -16,7 +16,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from pointocc_runtime.config import PLANES, PointOccConfig
 
-from .model import PointOcc
+from .model import PointOcc, upsample_tpv
 
 PARTS = {
     "projector": "lidar_tokenizer",
@@ -69,8 +69,8 @@ def mac_counts(config: PointOccConfig, num_points: int) -> dict[str, int]:
     with torch.no_grad():
         planes = counted("projector", lambda: model.project(*inputs))
         feats = counted("backbone", lambda: [model.lidar_backbone(x) for x in planes])
-        tpv = counted("neck", lambda: [model.lidar_neck(f) for f in feats])
-        counted("head", lambda: model.head(*tpv, queries))
+        half = counted("neck", lambda: [model.lidar_neck(f) for f in feats])
+        counted("head", lambda: model.head(*upsample_tpv(config, *half), queries))
     return {"total": sum(macs.values()), **macs}
 
 
@@ -87,7 +87,8 @@ def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[A
     for p in PLANES:
         for s, (u, v) in enumerate(config.stage_shapes(p)[1:], start=1):
             shapes[f"backbone.{p}.stage{s}"] = [1, config.stage_dims[s], u, v]
-        shapes[f"backbone.{p}"] = [1, f, *config.tpv_shape(p)]
+        shapes[f"backbone.{p}.neck"] = [1, f, *config.tpv_shape(p)]
+        shapes[f"backbone.{p}"] = [1, f, *config.plane_shape(p)]  # upsampled x2: graph output
     shapes["head.queries"] = [q, 3]
     shapes["head.logits"] = [q, config.num_classes]
     if config.task == "occ":

@@ -39,7 +39,8 @@ def test_info_shapes_cover_every_graph_boundary(capsys):
     shapes = run_json(capsys, "info", "--config", "seg", "--points", "1000", "--json")["shapes"]
     assert shapes["projector.features"] == [1000, 10]
     assert shapes["projector.hw"] == [1, 256, 480, 360]
-    assert shapes["backbone.dh"] == [1, 192, 16, 240]
+    assert shapes["backbone.dh.neck"] == [1, 192, 16, 240]
+    assert shapes["backbone.dh"] == [1, 192, 32, 480]
     assert shapes["backbone.wd.stage3"] == [1, 768, 45, 4]
     assert shapes["head.queries"] == [1000, 3]
     assert shapes["segmentation.labels"] == [1000]
@@ -48,7 +49,7 @@ def test_info_shapes_cover_every_graph_boundary(capsys):
 def test_demo_reports_shapes_and_stage_timings(capsys):
     doc = run_json(capsys, "demo", "--config", "nano-occ", "--points", "3000", "--json")
     assert doc["shapes"]["labels"] == [128, 128, 16]
-    assert doc["shapes"]["backbone.hw"] == [1, 32, 32, 24]
+    assert doc["shapes"]["backbone.hw"] == [1, 32, 64, 48]
     assert set(doc["ms"]) == {"preprocess", "projector", "backbone", "head", "upsample"}
     assert sum(doc["label_counts"].values()) == 128 * 128 * 16
 

@@ -8,7 +8,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pointocc.model import PointOcc, occupancy_labels, projector_inputs, upsample_slabs
+from pointocc.model import (
+    PointOcc,
+    occupancy_labels,
+    projector_inputs,
+    upsample_slabs,
+    upsample_tpv,
+)
 from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
 from pointocc_runtime.synthetic import toy_sweep
@@ -64,9 +70,8 @@ def test_paper_stage_shapes_equal_the_spec_table(name):
         for s in range(4):
             assert got[1 + s] == (f"stage{s}", (SPEC_STAGES[p][s], 96 * 2**s))
         assert got[5] == ("neck", torch.Size([1, 192, *SPEC_TPV[p]]))
-    head = model.tpv_aggregator
-    up = head.upsample(*tpv)
-    assert [tuple(x.shape) for x in up] == [
+    # the backbone graph ends with the x2 upsampling to the partition
+    assert [tuple(x.shape) for x in tpv] == [
         (1, 192, 480, 360),
         (1, 192, 360, 32),
         (1, 192, 32, 480),
@@ -101,7 +106,8 @@ def test_nano_forward_runs_every_module_with_the_expected_shapes(name):
     for p, plane, t in zip(PLANES, planes, tpv):
         assert tuple(plane.shape) == (1, config.point_channels, *config.plane_shape(p))
         assert [s[1][0] for s in shapes[p][1:5]] == config.stage_shapes(p)
-        assert tuple(t.shape) == (1, config.neck_channels, *config.tpv_shape(p))
+        assert shapes[p][5][1] == torch.Size([1, config.neck_channels, *config.tpv_shape(p)])
+        assert tuple(t.shape) == (1, config.neck_channels, *config.plane_shape(p))
         assert torch.isfinite(t).all()
     with torch.no_grad():
         if config.task == "seg":
@@ -145,9 +151,8 @@ def test_head_border_padding_clamps_outside_queries():
 
 def test_head_upsamples_x2_bilinearly_without_corner_alignment():
     config = get_config("nano-seg")
-    head = PointOcc(config).tpv_aggregator
     tpv = [torch.randn(1, 4, *config.tpv_shape(p)) for p in PLANES]
-    for p, x, up in zip(PLANES, tpv, head.upsample(*tpv)):
+    for p, x, up in zip(PLANES, tpv, upsample_tpv(config, *tpv)):
         ref = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
         assert up.shape[2:] == config.plane_shape(p)
         torch.testing.assert_close(up, ref, atol=0, rtol=0)

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pointocc.model import Projector, group_max
 from pointocc_runtime import get_config, prepare_points
@@ -341,3 +342,35 @@ def test_gradients_reach_every_parameter_and_match_reference(name):
         else:
             assert g.abs().max() > 1e-3, pname
         torch.testing.assert_close(g, p.grad, rtol=1e-7, atol=1e-9, msg=pname)
+
+
+def test_batch_stat_norm_equals_batch_norm_with_batch_statistics():
+    """Same semantics as BatchNorm1d(track_running_stats=False): biased variance, eps 1e-5."""
+    from pointocc.model.projector import BatchStatNorm
+
+    gen = torch.Generator().manual_seed(0)
+    for n in (2, 3, 511, 512, 513, 2000):
+        x = torch.randn(n, 7, generator=gen, dtype=torch.float64) * 3 + 1
+        norm = BatchStatNorm(7).double()
+        with torch.no_grad():
+            norm.weight.uniform_(0.5, 1.5, generator=gen)
+            norm.bias.normal_(generator=gen)
+            ref = F.batch_norm(x, None, None, norm.weight, norm.bias, training=True, eps=1e-5)
+            torch.testing.assert_close(norm(x), ref, atol=1e-10, rtol=0)
+
+
+def test_batch_stat_norm_is_accurate_on_a_large_sweep_in_float32():
+    """On 300k rows with values up to 255 (raw intensities), the two-level sums stay within
+    1e-6 of float64, where one running float32 sum drifts by about 1e-4."""
+    from pointocc.model.projector import BatchStatNorm
+
+    rng = np.random.default_rng(0)
+    x = np.stack(
+        [rng.uniform(0, 255, 300_000), rng.normal(20, 15, 300_000), rng.normal(0, 0.04, 300_000)],
+        axis=1,
+    ).astype(np.float32)
+    x64 = x.astype(np.float64)
+    truth = (x64 - x64.mean(0)) / np.sqrt(x64.var(0) + 1e-5)
+    with torch.no_grad():
+        got = BatchStatNorm(3)(torch.from_numpy(x)).numpy()
+    assert np.abs(got - truth).max() / np.abs(truth).max() < 1e-6

@@ -1,11 +1,12 @@
 """The PyTorch PointOcc model, one concept per file: projector, swin, neck, head, pointocc."""
 
-from .head import TPVHead
+from .head import TPVHead, upsample_tpv
 from .neck import FPN
 from .pointocc import (
     DEFAULT_QUERY_CHUNK,
     CheckpointError,
     PointOcc,
+    TPVEncoder,
     load_checkpoint,
     occupancy_labels,
     projector_inputs,
@@ -22,6 +23,7 @@ __all__ = [
     "PointOcc",
     "Projector",
     "Swin",
+    "TPVEncoder",
     "TPVHead",
     "WeightsError",
     "convert_imagenet_swin",
@@ -32,4 +34,5 @@ __all__ = [
     "projector_inputs",
     "save_checkpoint",
     "upsample_slabs",
+    "upsample_tpv",
 ]

@@ -1,7 +1,8 @@
 """The TPV head: sample the three planes at each query, sum, and decode to class logits.
 
 Per frame, each TPV plane is upsampled x2 (bilinear, align_corners=False) to the partition
-(`upsample`). Per query chunk, a query at continuous cell coordinates (q_rho, q_phi, q_z) samples
+(`upsample_tpv`, part of the backbone graph). Per query chunk, a query at continuous cell
+coordinates (q_rho, q_phi, q_z) samples
 HW at (rho, phi), WD at (phi, z) and DH at (z, rho) with bilinear grid_sample, border padding,
 align_corners=False; the three features are summed and decoded (`sample` + `decode`). Plane pixel
 [i, j] is sampled exactly at the query (i + 0.5, j + 0.5) of its two axes.
@@ -17,7 +18,22 @@ from torch import Tensor, nn
 from pointocc_runtime.config import PLANE_AXES, PLANES, PointOccConfig
 
 
+def upsample_tpv(
+    config: PointOccConfig, hw: Tensor, wd: Tensor, dh: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """TPV planes after the neck (1, F, ceil(U/2), ceil(V/2)) -> (1, F, U, V), the partition size.
+
+    Bilinear, align_corners=False: once per frame, before any query.
+    """
+    return tuple(
+        F.interpolate(x, size=config.plane_shape(p), mode="bilinear", align_corners=False)
+        for p, x in zip(PLANES, (hw, wd, dh))
+    )
+
+
 class TPVHead(nn.Module):
+    """Queries -> logits on TPV planes already upsampled to the partition (the head.onnx graph)."""
+
     def __init__(self, config: PointOccConfig):
         super().__init__()
         self.config = config
@@ -25,18 +41,11 @@ class TPVHead(nn.Module):
         self.decoder = nn.Sequential(nn.Linear(f, hidden), nn.Softplus(), nn.Linear(hidden, f))
         self.classifier = nn.Linear(f, config.num_classes)
 
-    def upsample(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """TPV planes (1, F, ceil(U/2), ceil(V/2)) -> (1, F, U, V) at the partition size."""
-        return tuple(
-            F.interpolate(x, size=self.config.plane_shape(p), mode="bilinear", align_corners=False)
-            for p, x in zip(PLANES, (hw, wd, dh))
-        )
-
     def sample(self, planes: tuple[Tensor, Tensor, Tensor], queries: Tensor) -> Tensor:
         """Sum of the three planes' bilinear samples at the queries.
 
         Args:
-            planes: upsampled hw, wd, dh, each (1, F, U, V).
+            planes: hw, wd, dh at the partition size, each (1, F, U, V).
             queries: (Q, 3) continuous (rho, phi, z) cell coordinates.
 
         Returns:
@@ -60,5 +69,5 @@ class TPVHead(nn.Module):
         return self.classifier(self.decoder(fused))
 
     def forward(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
-        """TPV planes + queries (Q, 3) -> logits (Q, num_classes)."""
-        return self.decode(self.sample(self.upsample(hw, wd, dh), queries))
+        """Upsampled TPV planes (1, F, U, V) x 3 + queries (Q, 3) -> logits (Q, num_classes)."""
+        return self.decode(self.sample((hw, wd, dh), queries))

@@ -1,11 +1,14 @@
 """PointOcc: projector -> shared Swin-T + FPN on each plane -> TPV head.
 
-The three stages are the three deployment graphs:
-    project(features, slots)      -> hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho)
-    encode(hw, wd, dh)            -> TPV planes at half the partition, (1, F, ., .) each
-    head(hw, wd, dh, queries)     -> logits (Q, num_classes)
-Top-level attribute names are the original's (lidar_tokenizer, lidar_backbone, lidar_neck,
-tpv_aggregator), so its checkpoints load with strict=True.
+The model is three modules, and each is exactly one deployment graph (`PointOcc.graphs`):
+    projector  Projector   (features, slots)        -> hw (1, C, rho, phi), wd (1, C, phi, z),
+                                                       dh (1, C, z, rho)
+    backbone   TPVEncoder  (hw, wd, dh)             -> the TPV planes, upsampled x2 to the
+                                                       partition: (1, F, rho, phi), ...
+    head       TPVHead     (hw, wd, dh, queries)    -> logits (Q, num_classes)
+PyTorch inference runs these same modules, chunking the queries like the runtime does. Top-level
+attribute names are the original's (lidar_tokenizer, lidar_backbone, lidar_neck, tpv_aggregator), so
+its checkpoints load with strict=True.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from torch import Tensor, nn
 from pointocc_runtime.config import PLANES, PointOccConfig
 from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
 
-from .head import TPVHead
+from .head import TPVHead, upsample_tpv
 from .neck import FPN
 from .projector import Projector
 from .swin import Swin
@@ -36,6 +39,25 @@ class CheckpointError(ValueError):
     """A checkpoint that does not fit the model; the message says which keys and how to fix it."""
 
 
+class TPVEncoder(nn.Module):
+    """The backbone graph: each plane through the same Swin-T and FPN, separately at its own size,
+    then upsampled x2 to the partition (per-frame work the head must not repeat per chunk)."""
+
+    def __init__(self, config: PointOccConfig, backbone: Swin, neck: FPN):
+        super().__init__()
+        self.config = config
+        self.backbone = backbone
+        self.neck = neck
+
+    def half(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Planes (1, C, U, V) -> TPV planes after the neck (1, F, ceil(U/2), ceil(V/2))."""
+        return tuple(self.neck(self.backbone(x)) for x in (hw, wd, dh))
+
+    def forward(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Planes (1, C, U, V) -> TPV planes (1, F, U, V)."""
+        return upsample_tpv(self.config, *self.half(hw, wd, dh))
+
+
 class PointOcc(nn.Module):
     def __init__(self, config: PointOccConfig):
         super().__init__()
@@ -45,6 +67,11 @@ class PointOcc(nn.Module):
         self.lidar_neck = FPN(config)
         self.tpv_aggregator = TPVHead(config)
 
+    def graphs(self) -> dict[str, nn.Module]:
+        """The three deployment graphs as modules sharing this model's parameters."""
+        encoder = TPVEncoder(self.config, self.lidar_backbone, self.lidar_neck)
+        return {"projector": self.lidar_tokenizer, "backbone": encoder, "head": self.tpv_aggregator}
+
     # -- the three stages ----------------------------------------------------------------------
 
     def project(self, features: Tensor, *slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -52,16 +79,17 @@ class PointOcc(nn.Module):
         return self.lidar_tokenizer(features, *slots)
 
     def encode(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Each plane through the same Swin-T and FPN, separately, at its own size."""
-        return tuple(self.lidar_neck(self.lidar_backbone(x)) for x in (hw, wd, dh))
+        """Planes -> TPV planes upsampled to the partition (the backbone graph)."""
+        return self.graphs()["backbone"](hw, wd, dh)
 
     def head(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
+        """Upsampled TPV planes + queries (Q, 3) -> logits (Q, num_classes) (the head graph)."""
         return self.tpv_aggregator(hw, wd, dh, queries)
 
     # -- whole-frame helpers -------------------------------------------------------------------
 
     def tpv(self, prepared: PreparedPoints) -> tuple[Tensor, Tensor, Tensor]:
-        """Prepared points -> the three TPV planes after the neck."""
+        """Prepared points -> the three upsampled TPV planes."""
         return self.encode(*self.project(*projector_inputs(prepared, self.device)))
 
     def point_logits(self, prepared: PreparedPoints, chunk: int = DEFAULT_QUERY_CHUNK) -> Tensor:
@@ -72,14 +100,8 @@ class PointOcc(nn.Module):
     def query_logits(
         self, tpv: tuple[Tensor, Tensor, Tensor], queries: Tensor, chunk: int = DEFAULT_QUERY_CHUNK
     ) -> Tensor:
-        """Logits (Q, num_classes) for any queries (Q, 3), answered chunk by chunk.
-
-        The planes are upsampled once; each chunk only samples and decodes.
-        """
-        head = self.tpv_aggregator
-        planes = head.upsample(*tpv)
-        parts = [head.decode(head.sample(planes, q)) for q in queries.split(chunk)]
-        return torch.cat(parts)
+        """Logits (Q, num_classes) for any queries (Q, 3), answered chunk by chunk."""
+        return torch.cat([self.head(*tpv, q) for q in queries.split(chunk)])
 
     def occupancy_logits(
         self, tpv: tuple[Tensor, Tensor, Tensor], chunk: int = DEFAULT_QUERY_CHUNK

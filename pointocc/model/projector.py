@@ -12,6 +12,7 @@ cell's input is all zeros, so its output is the one vector mlp(0), broadcast.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANES, PointOccConfig
@@ -20,13 +21,53 @@ from pointocc_runtime.config import PLANES, PointOccConfig
 PLANE_MLP_NAMES = {"hw": "mlp_xy", "wd": "mlp_yz", "dh": "mlp_zx"}
 
 
+#: Rows per block of the two-level sums behind the batch statistics (see BatchStatNorm).
+STAT_BLOCK = 512
+
+
+def batch_mean(x: Tensor, block: int = STAT_BLOCK) -> Tensor:
+    """Mean over the rows of x (N, C) by two-level summation: sums of `block` rows, then the sum
+    of those (plus the remainder rows). Float32 error grows with about sqrt(block) + sqrt(N /
+    block) instead of sqrt(N) for one running sum, in PyTorch and in onnxruntime alike."""
+    n = x.shape[0]
+    full = (n // block) * block
+    blocks = x[:full].reshape(-1, block, x.shape[1]).sum(1).sum(0)  # (C,)
+    return (blocks + x[full:].sum(0)) / n
+
+
+class BatchStatNorm(nn.Module):
+    """BatchNorm over the points of one sweep with the sweep's own statistics (biased variance),
+    at inference too: the original's BatchNorm1d(track_running_stats=False), same `weight` and
+    `bias` parameters.
+
+    Written out because the statistics must be accurate over 300k points in float32:
+    torch's CPU batch-norm kernel and onnxruntime's single ReduceMean both accumulate one running
+    sum, which on real 10-sweep clouds (intensities up to 255) is off by ~1e-4 relative; the
+    two-level sums of `batch_mean` are within ~3e-7 of a float64 computation on both sides.
+    """
+
+    def __init__(self, num_features: int, eps: float = 1e-5):
+        super().__init__()
+        self.num_features = num_features
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(num_features))
+        self.bias = nn.Parameter(torch.zeros(num_features))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x (N, C), N >= 2 -> (N, C)."""
+        mean = batch_mean(x)  # (C,)
+        centred = x - mean
+        var = batch_mean(centred * centred)  # (C,)
+        return centred * torch.rsqrt(var + self.eps) * self.weight + self.bias
+
+
 def point_mlp(in_channels: int, out_channels: int) -> nn.Sequential:
     """BN, Linear 64, BN, ReLU, Linear 128, BN, ReLU, Linear 256, BN, ReLU, Linear C.
 
     Every BatchNorm normalises with the statistics of the current sweep, at inference too (the
     original keeps no running statistics). No activation at the end: features may be negative.
     """
-    bn = lambda n: nn.BatchNorm1d(n, track_running_stats=False)  # noqa: E731
+    bn = BatchStatNorm
     return nn.Sequential(
         bn(in_channels),                                    # 0
         nn.Linear(in_channels, 64), bn(64), nn.ReLU(),      # 1, 2, 3
@@ -112,4 +153,11 @@ class Projector(nn.Module):
         return plane_cells.t().reshape(1, c, u, v)  # (1, C, U, V)
 
 
-__all__ = ["PLANE_MLP_NAMES", "Projector", "group_max", "point_mlp"]
+__all__ = [
+    "PLANE_MLP_NAMES",
+    "BatchStatNorm",
+    "Projector",
+    "batch_mean",
+    "group_max",
+    "point_mlp",
+]

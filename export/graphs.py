@@ -1,0 +1,72 @@
+"""Export one module of the model as one ONNX graph, exactly as it is (torch.export + onnxscript).
+
+The dynamic axes come from the graph's contract; one `torch.export.Dim` per axis name, so axes that
+share a name (the point count N of the features and of every slot array) share a symbol.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import warnings
+
+import onnx
+import torch
+from torch import Tensor, nn
+
+from pointocc_runtime.contract import GraphContract
+
+#: Smallest legal value per dynamic axis: batch-statistics BatchNorm needs 2 points; torch.export
+#: would specialise an axis whose example size is 0 or 1.
+MIN_SIZE = {"N": 2}
+
+
+def dynamic_shapes(contract: GraphContract) -> tuple[dict[int, object], ...]:
+    dims = {
+        name: torch.export.Dim(name, min=MIN_SIZE.get(name, 1)) for name in contract.dynamic_axes
+    }
+    return tuple(
+        {axis: dims[d] for axis, d in enumerate(spec.shape) if isinstance(d, str)}
+        for spec in contract.inputs
+    )
+
+
+def export_graph(
+    module: nn.Module,
+    contract: GraphContract,
+    example: list[Tensor],
+    opset: int,
+    metadata: dict[str, str],
+) -> onnx.ModelProto:
+    """Export `module(*example)` under the contract's names and dynamic axes.
+
+    Returns:
+        The ONNX model, with `metadata` in its metadata_props (not yet checked or saved).
+    """
+    module.eval()
+    quiet = io.StringIO()
+    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+    with (
+        torch.no_grad(),
+        contextlib.redirect_stdout(quiet),
+        warnings.catch_warnings(),
+    ):
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            module,
+            tuple(example),
+            dynamo=True,
+            opset_version=opset,
+            input_names=contract.input_names,
+            output_names=contract.output_names,
+            dynamic_shapes=dynamic_shapes(contract) if contract.dynamic_axes else None,
+            optimize=True,
+            verbose=False,
+        )
+    model = program.model_proto
+    del model.metadata_props[:]
+    for key, value in metadata.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    return model

@@ -1,0 +1,89 @@
+"""Per-stage latency of the ONNX pipeline (numpy + onnxruntime only).
+
+Each run is a whole frame; stage times come from the pipeline's own timers. Medians and 90th
+percentiles over the runs; the first (warm-up) run is not counted.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .pipeline import Pipeline
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    return {"p50": float(np.percentile(values, 50)), "p90": float(np.percentile(values, 90))}
+
+
+def run_frame(pipeline: Pipeline, points: np.ndarray) -> dict[str, float]:
+    """One frame through the pipeline; returns {stage: ms} (and "total")."""
+    t0 = time.perf_counter()
+    if pipeline.config.task == "seg":
+        pipeline.segment(points)
+    else:
+        pipeline.occupancy(points)
+    total = (time.perf_counter() - t0) * 1e3
+    return {**pipeline.timings, "total": total}
+
+
+def bench(
+    pipeline: Pipeline,
+    points: np.ndarray,
+    runs: int = 5,
+    torch_frame: Callable[[], float] | None = None,
+    log: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """The `pointocc bench --json` document.
+
+    With `torch_frame` (a callable timing one PyTorch eager frame in ms), the two are run
+    alternately in the same process, so both see the same machine state.
+    """
+    run_frame(pipeline, points)  # warm-up: allocations, first-run optimisations
+    if torch_frame:
+        torch_frame()
+    frames, torch_ms = [], []
+    for i in range(runs):
+        frames.append(run_frame(pipeline, points))
+        msg = f"run {i + 1}/{runs}: onnx {frames[-1]['total']:.0f} ms"
+        if torch_frame:
+            torch_ms.append(torch_frame())
+            msg += f", torch {torch_ms[-1]:.0f} ms"
+        log(msg)
+    stages = [k for k in frames[0] if k != "total"]
+    doc = {
+        "points": int(len(points)),
+        "runs": runs,
+        "stages": {
+            s: {
+                "p50_ms": percentiles([f[s] for f in frames])["p50"],
+                "p90_ms": percentiles([f[s] for f in frames])["p90"],
+            }
+            for s in stages
+        },
+        "total_ms": percentiles([f["total"] for f in frames]),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    if torch_frame:
+        doc["torch_total_ms"] = percentiles(torch_ms)
+        doc["speedup_vs_torch"] = doc["torch_total_ms"]["p50"] / doc["total_ms"]["p50"]
+    return doc
+
+
+def format_bench(doc: dict) -> str:
+    lines = [
+        f"{doc['points']:,} points, {doc['runs']} runs",
+        f"{'stage':<12} {'p50 ms':>10} {'p90 ms':>10}",
+    ]
+    for s, v in doc["stages"].items():
+        lines.append(f"{s:<12} {v['p50_ms']:>10.1f} {v['p90_ms']:>10.1f}")
+    lines.append(f"{'total':<12} {doc['total_ms']['p50']:>10.1f} {doc['total_ms']['p90']:>10.1f}")
+    if "torch_total_ms" in doc:
+        t = doc["torch_total_ms"]
+        lines.append(f"{'torch eager':<12} {t['p50']:>10.1f} {t['p90']:>10.1f}")
+        lines.append(f"speed-up vs torch (median): {doc['speedup_vs_torch']:.2f}x")
+    lines.append(f"peak RSS {doc['peak_rss_mb']:.0f} MB")
+    return "\n".join(lines)

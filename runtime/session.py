@@ -1,0 +1,52 @@
+"""One onnxruntime session per graph, checked against the graph's contract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from .contract import GraphContract
+
+
+class GraphSession:
+    """A session for one graph, fed and read by the contract's names.
+
+    Args:
+        path: the .onnx file.
+        contract: its contract from the manifest.
+        threads: intra-op threads (None: onnxruntime's default, one per core).
+        providers: onnxruntime execution providers (default: CPU).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        contract: GraphContract,
+        threads: int | None = None,
+        providers: list[str] | None = None,
+    ):
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.inter_op_num_threads = 1
+        if threads:
+            options.intra_op_num_threads = threads
+        # The three graphs run one after another: idle threads must not spin between them.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.contract = contract
+        self.session = ort.InferenceSession(
+            str(path), options, providers=providers or ["CPUExecutionProvider"]
+        )
+        got_in = [i.name for i in self.session.get_inputs()]
+        got_out = [o.name for o in self.session.get_outputs()]
+        if got_in != contract.input_names or got_out != contract.output_names:
+            raise ValueError(
+                f"{Path(path).name}: inputs {got_in} / outputs {got_out} differ from the "
+                f"manifest's {contract.input_names} / {contract.output_names}; re-export"
+            )
+
+    def run(self, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Run with {input name: array}; returns the outputs in contract order."""
+        return self.session.run(self.contract.output_names, feed)

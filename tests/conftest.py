@@ -1,0 +1,48 @@
+"""Shared fixtures: the nano presets exported once per test session, and the real scans."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared_file(folder: str, pattern: str) -> Path:
+    """A file of ../shared/data, or skip the test when the folder is absent."""
+    files = sorted((DATA / folder).glob(pattern)) if (DATA / folder).is_dir() else []
+    if not files:
+        pytest.skip(f"../shared/data/{folder} is absent")
+    return files[0]
+
+
+@pytest.fixture(scope="session")
+def exported(tmp_path_factory):
+    """Export a nano preset once: exported(name) -> (model directory, PyTorch model)."""
+    from pointocc_export.exporter import export_model
+    from pointocc_export.weights import build_model
+    from pointocc_runtime.config import get_config
+
+    cache: dict[str, tuple[Path, object]] = {}
+
+    def get(name: str):
+        if name not in cache:
+            model, weights = build_model(get_config(name), None, seed=0)
+            out = tmp_path_factory.mktemp("models") / name
+            export_model(model, out, weights=weights, log=lambda s: None)
+            cache[name] = (out, model)
+        return cache[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def real_keyframe() -> np.ndarray:
+    path = shared_file("nuscenes_keyframe", "*.pcd.bin")
+    return np.fromfile(path, np.float32).reshape(-1, 5)
+
+
+@pytest.fixture(scope="session")
+def real_sweeps() -> np.ndarray:
+    path = shared_file("nuscenes_10sweeps", "*.pcd.bin")
+    return np.fromfile(path, np.float32).reshape(-1, 5)

@@ -1,0 +1,221 @@
+"""The exported model directory: files, manifest, graph rules, atomic writes, a third opinion."""
+
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import helper
+
+from pointocc.model import projector_inputs
+from pointocc_export.checks import GraphCheckError, check_graph, lint_operators
+from pointocc_export.exporter import ExportError, export_model
+from pointocc_export.graphs import export_graph
+from pointocc_export.parity import MAX_REL, compare
+from pointocc_export.weights import build_model
+from pointocc_runtime.config import PointOccConfig, get_config
+from pointocc_runtime.contract import GRAPHS, contracts
+from pointocc_runtime.model_dir import read_model_dir, sha256_file
+from pointocc_runtime.pipeline import Pipeline, projector_feed
+from pointocc_runtime.preprocess import prepare_points
+from pointocc_runtime.synthetic import toy_sweep
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_model_directory_holds_three_graphs_and_a_complete_manifest(exported, name):
+    path, model = exported(name)
+    assert sorted(p.name for p in path.iterdir()) == [
+        "backbone.onnx", "head.onnx", "manifest.json", "projector.onnx",
+    ]  # fmt: skip
+    manifest = json.loads((path / "manifest.json").read_text())
+    assert PointOccConfig.from_dict(manifest["config"]) == model.config
+    assert manifest["opset"] == 18
+    assert manifest["classes"]["names"][1] == "barrier"
+    assert len(manifest["classes"]["colours"]) == 17
+    expected = contracts(model.config)
+    for g in GRAPHS:
+        entry = manifest["graphs"][g]
+        assert entry["sha256"] == sha256_file(path / entry["file"])
+        assert {k: entry[k] for k in ("file", "inputs", "outputs")} == expected[g].to_dict()
+        assert manifest["parity"]["graphs"][g]["max_rel"] <= MAX_REL
+        onx = onnx.load(str(path / entry["file"]), load_external_data=False)
+        meta = {p.key: p.value for p in onx.metadata_props}
+        assert PointOccConfig.from_json(meta["pointocc.config"]) == model.config
+        assert meta["pointocc.graph"] == g
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_every_graph_passes_checker_lint_and_contract(exported, name):
+    path, model = exported(name)
+    for contract in contracts(model.config).values():
+        onx = onnx.load(str(path / contract.file))
+        check_graph(onx, contract)  # raises on any problem
+        assert {o.domain for o in onx.opset_import} <= {"", "ai.onnx"}
+        assert {n.domain for n in onx.graph.node} <= {"", "ai.onnx"}
+    dynamic = {g: c.dynamic_axes for g, c in contracts(model.config).items()}
+    assert dynamic == {"projector": ("N", "M_hw", "M_wd", "M_dh"), "backbone": (), "head": ("Q",)}
+
+
+def test_projector_pools_with_scatter_elements_max():
+    """The projector's pooling is ScatterElements(max) (correct with several threads), never
+    ScatterND(max), whose onnxruntime CPU kernel races with duplicate indices."""
+    config = get_config("nano-seg")
+    model, _ = build_model(config, None, 0)
+    prepared = prepare_points(toy_sweep(3000), config)
+    onx = export_graph(
+        model.lidar_tokenizer, contracts(config)["projector"], projector_inputs(prepared), 18, {}
+    )
+    reductions = {
+        (n.op_type, helper.get_attribute_value(a).decode())
+        for n in onx.graph.node
+        for a in n.attribute
+        if a.name == "reduction"
+    }
+    assert ("ScatterElements", "max") in reductions
+    assert ("ScatterND", "max") not in reductions
+
+
+def _one_node_model(op, inputs, outputs, opset, domain="", **attrs):
+    node = helper.make_node(
+        op, [i.name for i in inputs], [o.name for o in outputs], domain=domain, **attrs
+    )
+    graph = helper.make_graph([node], "g", inputs, outputs)
+    imports = [helper.make_opsetid("", opset)]
+    if domain:
+        imports.append(helper.make_opsetid(domain, 1))
+    return helper.make_model(graph, opset_imports=imports)
+
+
+def test_lint_rejects_attributes_the_opset_does_not_allow():
+    f = onnx.TensorProto.FLOAT
+    data = helper.make_tensor_value_info("data", f, [4])
+    idx = helper.make_tensor_value_info("idx", onnx.TensorProto.INT64, [2])
+    upd = helper.make_tensor_value_info("upd", f, [2])
+    out = helper.make_tensor_value_info("out", f, [4])
+    scatter16 = _one_node_model("ScatterElements", [data, idx, upd], [out], 16, reduction="max")
+    assert any("reduction='max' is not allowed at opset 16" in p for p in lint_operators(scatter16))
+    scatter18 = _one_node_model("ScatterElements", [data, idx, upd], [out], 18, reduction="max")
+    assert lint_operators(scatter18) == []
+
+    x = helper.make_tensor_value_info("x", f, [1, 1, 4, 4])
+    grid = helper.make_tensor_value_info("grid", f, [1, 2, 2, 2])
+    y = helper.make_tensor_value_info("y", f, [1, 1, 2, 2])
+    gs18 = _one_node_model("GridSample", [x, grid], [y], 18, mode="linear")
+    assert any("mode='linear' is not allowed at opset 18" in p for p in lint_operators(gs18))
+    gs20 = _one_node_model("GridSample", [x, grid], [y], 20, mode="bilinear")
+    assert any("mode='bilinear' is not allowed at opset 20" in p for p in lint_operators(gs20))
+
+    custom = _one_node_model("Fancy", [x], [y], 18, domain="com.example")
+    problems = lint_operators(custom)
+    assert any("custom domain 'com.example'" in p for p in problems)
+    assert any("com.example::Fancy" in p for p in problems)
+
+
+def test_contract_check_rejects_an_undeclared_dynamic_axis(exported):
+    path, model = exported("nano-seg")
+    contract = contracts(model.config)["backbone"]
+    onx = onnx.load(str(path / contract.file))
+    onx.graph.input[0].type.tensor_type.shape.dim[2].dim_param = "H"
+    with pytest.raises(GraphCheckError, match=r"input hw: shape \[1, 32, 'H', 44\]"):
+        check_graph(onx, contract)
+
+
+def test_export_refuses_to_replace_a_foreign_directory(tmp_path):
+    target = tmp_path / "precious"
+    target.mkdir()
+    (target / "notes.txt").write_text("keep me")
+    model, weights = build_model(get_config("nano-seg"), None, 0)
+    with pytest.raises(ExportError, match="not a pointocc model directory"):
+        export_model(model, target, weights=weights, log=lambda s: None)
+    assert (target / "notes.txt").read_text() == "keep me"
+
+
+def test_interrupted_export_leaves_nothing_behind(tmp_path, monkeypatch):
+    import pointocc_export.exporter as exporter
+
+    real = exporter.export_graph
+
+    def failing(module, contract, *args, **kwargs):
+        if contract.name == "backbone":
+            raise KeyboardInterrupt
+        return real(module, contract, *args, **kwargs)
+
+    monkeypatch.setattr(exporter, "export_graph", failing)
+    model, weights = build_model(get_config("nano-seg"), None, 0)
+    with pytest.raises(KeyboardInterrupt):
+        export_model(model, tmp_path / "model", weights=weights, log=lambda s: None)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_reexport_replaces_an_earlier_model_directory(exported, tmp_path):
+    src, _ = exported("nano-seg")
+    model, weights = build_model(get_config("nano-seg"), None, seed=1)
+    target = tmp_path / "model"
+    target.mkdir()
+    for f in src.iterdir():
+        (target / f.name).write_bytes(f.read_bytes())
+    export_model(model, target, weights=weights, log=lambda s: None)
+    assert read_model_dir(target).manifest["weights"]["seed"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
+
+
+def test_static_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path):
+    dynamic_dir, model = exported("nano-seg")
+    _, weights = build_model(model.config, None, 0)
+    static_dir = tmp_path / "static"
+    export_model(model, static_dir, chunk=1000, static_head=True, weights=weights, log=print)
+    static = Pipeline.from_dir(static_dir)
+    assert static.model.contracts["head"].inputs[-1].shape == (1000, 3)
+    onx = onnx.load(str(static_dir / "head.onnx"))
+    assert [d.dim_value for d in onx.graph.input[3].type.tensor_type.shape.dim] == [1000, 3]
+    points = toy_sweep(2500, seed=4)  # 2500 = 2 full chunks + a padded one
+    a_labels, a_logits = static.segment(points, return_logits=True)
+    b_labels, b_logits = Pipeline.from_dir(dynamic_dir).segment(points, return_logits=True)
+    assert np.array_equal(a_labels, b_labels)
+    assert compare(a_logits, b_logits)["max_rel"] < 1e-6
+
+
+def _reference_outputs(onx: onnx.ModelProto, feed: dict) -> list[np.ndarray]:
+    from onnx.reference import ReferenceEvaluator
+
+    return ReferenceEvaluator(onx).run(None, feed)
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, name):
+    """onnx.reference is a third, independent implementation of the operators. Its GridSample
+    only knows the opset-20 mode names, so the head is checked on an opset-20 export of the same
+    module (the opset-18 and opset-20 heads are compared in onnxruntime too)."""
+    path, model = exported(name)
+    config = model.config
+    prepared = prepare_points(toy_sweep(1500, seed=2), config)
+    pipe = Pipeline.from_dir(path)
+    feeds = {"projector": projector_feed(prepared)}
+    planes = pipe.sessions["projector"].run(feeds["projector"])
+    feeds["backbone"] = dict(zip(("hw", "wd", "dh"), planes))
+    tpv = pipe.sessions["backbone"].run(feeds["backbone"])
+    queries = prepared.queries[:300]
+    feeds["head"] = {**dict(zip(("tpv_hw", "tpv_wd", "tpv_dh"), tpv)), "queries": queries}
+    head20 = export_graph(
+        model.tpv_aggregator,
+        contracts(config)["head"],
+        [torch.from_numpy(x) for x in tpv] + [torch.from_numpy(queries)],
+        20,
+        {},
+    )
+    head20_ort = ort.InferenceSession(head20.SerializeToString()).run(None, feeds["head"])[0]
+    head18_ort = pipe.sessions["head"].run(feeds["head"])[0]
+    assert compare(head20_ort, head18_ort)["max_abs"] == 0.0
+    graphs = {
+        "projector": onnx.load(str(path / "projector.onnx")),
+        "backbone": onnx.load(str(path / "backbone.onnx")),
+        "head": head20,
+    }
+    ort_out = {"projector": planes, "backbone": tpv, "head": [head18_ort]}
+    for g, onx in graphs.items():
+        ref = _reference_outputs(onx, feeds[g])
+        for a, b in zip(ref, ort_out[g]):
+            stats = compare(np.asarray(a), b)
+            assert stats["max_rel"] < 1e-5, (g, stats)

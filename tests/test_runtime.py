@@ -1,0 +1,185 @@
+"""The torch-free runtime: pipeline outputs, parity with PyTorch, streaming, files and errors."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pointocc_export.parity import MAX_REL, MIN_LABEL_AGREEMENT, compare, parity
+from pointocc_runtime.io import read_points, save_labels
+from pointocc_runtime.model_dir import ModelDirError, read_model_dir
+from pointocc_runtime.pipeline import Pipeline
+from pointocc_runtime.preprocess import PointsError, occupancy_queries
+from pointocc_runtime.synthetic import toy_sweep
+from pointocc_runtime.upsample import occupancy_argmax, upsample_slabs
+
+
+def test_segment_returns_one_label_1_to_16_per_point(exported):
+    path, _ = exported("nano-seg")
+    pipe = Pipeline.from_dir(path)
+    points = toy_sweep(3000, seed=1)
+    labels, logits = pipe.segment(points, return_logits=True)
+    assert labels.dtype == np.uint8 and labels.shape == (3000,)
+    assert labels.min() >= 1 and labels.max() <= 16  # noise (0) is never predicted
+    assert np.array_equal(labels, logits[:, 1:].argmax(1) + 1)
+    assert set(pipe.timings) == {"preprocess", "projector", "backbone", "head"}
+
+
+def test_occupancy_returns_the_full_grid_and_optionally_the_coarse_logits(exported):
+    path, model = exported("nano-occ")
+    pipe = Pipeline.from_dir(path)
+    labels, coarse = pipe.occupancy(toy_sweep(3000, seed=1), return_coarse=True)
+    assert labels.dtype == np.uint8 and labels.shape == model.config.occ_size
+    assert coarse.shape == (17, *model.config.occ_coarse_size)
+    assert set(pipe.timings) == {"preprocess", "projector", "backbone", "head", "upsample"}
+
+
+@pytest.mark.parametrize("slab", [1, 5, 8, 100])
+def test_numpy_streamed_upsampling_matches_torch_trilinear(slab):
+    """Same interpolation as F.interpolate(trilinear, align_corners=False) up to float32 rounding
+    of a different summation order (measured 2e-7 on unit-scale logits; bound 1e-5)."""
+    rng = np.random.default_rng(0)
+    coarse = rng.standard_normal((17, 9, 7, 5)).astype(np.float32)
+    ref = F.interpolate(
+        torch.from_numpy(coarse)[None], scale_factor=2, mode="trilinear", align_corners=False
+    )[0].numpy()
+    parts = dict(upsample_slabs(coarse, slab))
+    fine = np.concatenate([parts[k] for k in sorted(parts)], axis=1)
+    assert fine.shape == ref.shape
+    assert np.abs(fine - ref).max() < 1e-5
+    labels = occupancy_argmax(coarse, slab)
+    top2 = np.sort(ref, axis=0)[-2:]
+    clear = (top2[1] - top2[0]) > 1e-4
+    assert np.array_equal(labels[clear], ref.argmax(0)[clear])
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_parity_on_a_generated_sweep(exported, name):
+    path, model = exported(name)
+    doc = parity(model, path, toy_sweep(6000, seed=7), repeats=3)
+    for g in ("projector", "backbone", "head"):
+        assert doc["graphs"][g]["max_rel"] <= MAX_REL, (g, doc["graphs"][g])
+        assert doc["graphs"][g]["cosine"] > 0.999999
+    assert doc["label_agreement"] >= MIN_LABEL_AGREEMENT
+    assert doc["deterministic"] is True
+    assert doc["threads_equal"] is True
+    assert doc["passed"] is True
+
+
+def test_parity_on_a_real_key_frame(exported, real_keyframe):
+    path, model = exported("nano-seg")
+    doc = parity(model, path, real_keyframe, repeats=2)
+    assert all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values()), doc["graphs"]
+    assert doc["label_agreement"] >= MIN_LABEL_AGREEMENT
+    assert doc["deterministic"] and doc["threads_equal"]
+
+
+def test_parity_on_a_real_10_sweep_cloud(exported, real_sweeps):
+    path, model = exported("nano-occ")
+    doc = parity(model, path, real_sweeps, repeats=2)
+    assert all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values()), doc["graphs"]
+    assert doc["label_agreement"] >= MIN_LABEL_AGREEMENT
+    assert doc["deterministic"] and doc["threads_equal"]
+
+
+def test_query_chunk_size_changes_no_label(exported):
+    path, model = exported("nano-occ")
+    pipe = Pipeline.from_dir(path)
+    prepared = pipe.prepare(toy_sweep(3000, seed=2))
+    tpv = pipe.tpv(prepared)
+    queries = occupancy_queries(model.config)
+    base = pipe.query(tpv, queries, chunk=len(queries))
+    for chunk in (999, 4096, 20000):
+        other = pipe.query(tpv, queries, chunk=chunk)
+        assert np.array_equal(other.argmax(1), base.argmax(1))
+        assert compare(other, base)["max_rel"] < 1e-6
+
+
+def test_a_changed_graph_file_is_refused_by_name(exported, tmp_path):
+    src, _ = exported("nano-seg")
+    bad = tmp_path / "model"
+    shutil.copytree(src, bad)
+    with open(bad / "head.onnx", "r+b") as fh:
+        fh.seek(100)
+        byte = fh.read(1)
+        fh.seek(100)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    with pytest.raises(ModelDirError, match="head.onnx does not match its sha256"):
+        Pipeline.from_dir(bad)
+
+
+def test_an_incompatible_model_directory_is_refused(exported, tmp_path):
+    src, _ = exported("nano-seg")
+    bad = tmp_path / "model"
+    shutil.copytree(src, bad)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelDirError, match="format version 99.*re-export"):
+        read_model_dir(bad)
+    (bad / "manifest.json").unlink()
+    with pytest.raises(ModelDirError, match="no manifest.json"):
+        read_model_dir(bad)
+
+
+@pytest.mark.parametrize(
+    "points, match",
+    [
+        (np.zeros((10, 3), np.float32), r"\[N, 4\].*got shape \[10, 3\]"),
+        (np.zeros((10,), np.float32), r"got shape \[10\]"),
+        (np.zeros((10, 4), np.int32), "must be floating point.*int32"),
+        (np.zeros((0, 4), np.float32), "empty"),
+        (np.array([[0, 0, 0, 0], [np.nan, 1, 1, 1]], np.float32), "1 of 2 points hold NaN"),
+        (np.array([[0, 0, 0, 0], [np.inf, 1, 1, 1]], np.float32), "NaN or Inf"),
+    ],
+)
+def test_bad_points_get_a_clear_error(exported, points, match):
+    pipe = Pipeline.from_dir(exported("nano-seg")[0])
+    with pytest.raises(PointsError, match=match):
+        pipe.segment(points)
+
+
+def test_float64_points_are_converted_silently(exported):
+    pipe = Pipeline.from_dir(exported("nano-seg")[0])
+    points = toy_sweep(2000, seed=3)
+    assert np.array_equal(pipe.segment(points.astype(np.float64)), pipe.segment(points))
+
+
+def test_readers_by_extension_and_by_format(tmp_path):
+    pts5 = toy_sweep(100)
+    pts5.tofile(tmp_path / "a.pcd.bin")
+    pts5[:, :4].tofile(tmp_path / "b.bin")
+    np.save(tmp_path / "c.npy", pts5)
+    assert np.array_equal(read_points(tmp_path / "a.pcd.bin"), pts5)
+    assert np.array_equal(read_points(tmp_path / "b.bin"), pts5[:, :4])
+    assert np.array_equal(read_points(tmp_path / "c.npy"), pts5)
+    assert read_points(tmp_path / "a.pcd.bin", "kitti").shape == (125, 4)
+    toy_sweep(101)[:, :4].tofile(tmp_path / "odd.bin")  # 1616 bytes: 80.8 five-float records
+    with pytest.raises(PointsError, match="1616 bytes is not a whole number of 5-float32"):
+        read_points(tmp_path / "odd.bin", "nuscenes")
+    (tmp_path / "d.txt").write_text("1 2 3")
+    with pytest.raises(PointsError, match="cannot tell the point format"):
+        read_points(tmp_path / "d.txt")
+
+
+def test_real_semantickitti_scan_reads_as_four_columns():
+    from conftest import shared_file
+
+    path = shared_file("semantickitti", "*.bin")
+    points = read_points(path)
+    assert points.shape == (123389, 4)
+
+
+def test_label_files_are_written_atomically_in_each_format(tmp_path):
+    labels = np.arange(1, 17, dtype=np.uint8).repeat(3)
+    save_labels(tmp_path / "s.bin", labels)
+    assert np.array_equal(np.fromfile(tmp_path / "s.bin", np.uint8), labels)
+    save_labels(tmp_path / "s.npz", labels, logits=np.ones((48, 17), np.float32))
+    with np.load(tmp_path / "s.npz") as z:
+        assert np.array_equal(z["labels"], labels) and z["logits"].shape == (48, 17)
+    with pytest.raises(ValueError, match="use a .bin, .npy or .npz"):
+        save_labels(tmp_path / "s.txt", labels)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.npz"]
