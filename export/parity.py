@@ -38,7 +38,7 @@ def compare(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     return {
         "max_abs": float(diff),
         "max_rel": float(diff / scale) if scale > 0 else float(diff),
-        "cosine": float(a64 @ b64 / denom) if denom > 0 else 1.0,
+        "cosine": min(float(a64 @ b64 / denom), 1.0) if denom > 0 else 1.0,  # rounding above 1
     }
 
 
@@ -127,14 +127,14 @@ def parity(
     log("per-graph parity ...")
     doc = graph_parity(two, ref)
     log(f"end to end, {repeats} onnxruntime runs at 2 threads ...")
-    runs = []
-    for i in range(max(repeats, 1)):
-        runs.append(run_pipeline(two, points))
+    labels, logits = run_pipeline(two, points)
+    deterministic = True
+    for i in range(1, max(repeats, 1)):
+        again = run_pipeline(two, points)  # compared at once: only one extra run held
+        deterministic &= np.array_equal(again[0], labels) and np.array_equal(again[1], logits)
         log(f"  run {i + 1}/{repeats}: {sum(two.timings.values()):.0f} ms")
-    labels, logits = runs[0]
-    deterministic = all(
-        np.array_equal(r[0], labels) and np.array_equal(r[1], logits) for r in runs[1:]
-    )
+        del again
+    del two
     log("1 intra-op thread ...")
     one_labels, one_logits = run_pipeline(Pipeline.from_dir(model_dir, threads=1), points)
     threads_equal = bool(

@@ -10,6 +10,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 from pointocc_runtime.config import PRESETS, ConfigError, get_config
 from pointocc_runtime.preprocess import PointsError
@@ -26,17 +27,23 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     doc = run_demo(
         get_config(args.config),
+        out=args.out,
         num_points=args.points,
         seed=args.seed,
         checkpoint=args.checkpoint,
-        threads=args.threads,
-        log=(lambda s: None) if args.json else print,
+        repeats=args.repeats,
+        runs=args.runs,
+        log=(lambda s: print(s, file=sys.stderr)) if args.json else print,
     )
     if args.json:
         print(json.dumps(doc, indent=2))
-    return 0
+    return 0 if doc["parity"]["passed"] else 1
 
 
 def _load_points(args: argparse.Namespace):
@@ -77,10 +84,23 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     from pointocc_runtime.io import save_labels
     from pointocc_runtime.pipeline import Pipeline
 
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"cannot write {out}: there is no folder {out.parent}")
+    if out.suffix.lower() not in (".bin", ".npy", ".npz"):
+        raise ValueError(f"--out {out.name}: use a .bin, .npy or .npz file name")
+    if args.logits and out.suffix.lower() != ".npz":
+        raise ValueError(f"--logits needs an .npz output, got {out.name}")
     pipeline = Pipeline.from_dir(args.model, threads=args.threads)
+    task = args.task or pipeline.config.task
+    if task != pipeline.config.task:
+        raise ValueError(
+            f"{args.model} holds a {pipeline.config.task} model; run it with --task "
+            f"{pipeline.config.task}, not --task {task}"
+        )
     points = _load_points(args)
     extra = {}
-    if args.task == "seg":
+    if task == "seg":
         labels, logits = pipeline.segment(points, return_logits=True)
         if args.logits:
             extra["logits"] = logits
@@ -153,12 +173,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser(
-        "demo", help="build a model, run it on a generated sweep, print shapes and timings"
+        "demo", help="export, run onnxruntime on a generated sweep, print parity and timings"
     )
-    p.add_argument("--config", default="occ", help=f"preset name ({names})")
+    p.add_argument("--config", default="nano-occ", help=f"preset name ({names})")
+    p.add_argument("--out", default=None, help="keep the model directory here (default: temp)")
     p.add_argument("--points", type=int, default=None, help="points in the generated sweep")
     p.add_argument("--seed", type=int, default=0, help="seed of the sweep and of fresh weights")
     p.add_argument("--checkpoint", default=None, help="weights to load (default: fresh weights)")
+    p.add_argument("--repeats", type=int, default=3, help="onnxruntime runs for determinism")
+    p.add_argument("--runs", type=int, default=3, help="timed runs")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_demo)
@@ -176,7 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("infer", help="run a model directory on a point file (no torch)")
     p.add_argument("--model", required=True, help="model directory")
     _add_points(p)
-    p.add_argument("--task", required=True, choices=["seg", "occ"])
+    p.add_argument(
+        "--task", default=None, choices=["seg", "occ"], help="must match the model (default: it)"
+    )
     p.add_argument("--out", required=True, help=".bin (lidarseg submission), .npy or .npz")
     p.add_argument("--logits", action="store_true", help="also store logits (.npz only)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")

@@ -12,6 +12,9 @@ from .config import (
     PointOccConfig,
     get_config,
 )
+from .io import read_points, save_labels
+from .model_dir import ModelDirError, read_model_dir
+from .pipeline import Pipeline
 from .preprocess import (
     PlaneSlots,
     PointsError,
@@ -28,6 +31,8 @@ __all__ = [
     "PLANES",
     "PRESETS",
     "ConfigError",
+    "ModelDirError",
+    "Pipeline",
     "PlaneSlots",
     "PointOccConfig",
     "PointsError",
@@ -37,5 +42,8 @@ __all__ = [
     "get_config",
     "occupancy_queries",
     "prepare_points",
+    "read_model_dir",
+    "read_points",
+    "save_labels",
     "toy_sweep",
 ]

@@ -42,6 +42,8 @@ def bench(
     With `torch_frame` (a callable timing one PyTorch eager frame in ms), the two are run
     alternately in the same process, so both see the same machine state.
     """
+    if runs < 1:
+        raise ValueError(f"--runs must be at least 1, got {runs}")
     run_frame(pipeline, points)  # warm-up: allocations, first-run optimisations
     if torch_frame:
         torch_frame()

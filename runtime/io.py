@@ -68,6 +68,8 @@ def read_points(path: str | Path, format: str | None = None) -> np.ndarray:
 def write_atomic(path: str | Path, write) -> None:
     """Call write(temporary path) and rename the result to path (nothing half-written)."""
     path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"cannot write {path}: there is no folder {path.parent}")
     fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=path.suffix)
     os.close(fd)
     try:

@@ -31,6 +31,9 @@ class GraphSession:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.inter_op_num_threads = 1
+        # No arena: it keeps the peak of every stage reserved (5.3 GB instead of 3.0 GB for the
+        # paper occupancy model on a 271k-point cloud); the memory-pattern planner stays on.
+        options.enable_cpu_mem_arena = False
         if threads:
             options.intra_op_num_threads = threads
         # The three graphs run one after another: idle threads must not spin between them.

@@ -46,12 +46,15 @@ def test_info_shapes_cover_every_graph_boundary(capsys):
     assert shapes["segmentation.labels"] == [1000]
 
 
-def test_demo_reports_shapes_and_stage_timings(capsys):
-    doc = run_json(capsys, "demo", "--config", "nano-occ", "--points", "3000", "--json")
-    assert doc["shapes"]["labels"] == [128, 128, 16]
-    assert doc["shapes"]["backbone.hw"] == [1, 32, 64, 48]
-    assert set(doc["ms"]) == {"preprocess", "projector", "backbone", "head", "upsample"}
-    assert sum(doc["label_counts"].values()) == 128 * 128 * 16
+def test_demo_exports_runs_and_reports_parity_and_timings(capsys, tmp_path):
+    doc = run_json(
+        capsys, "demo", "--config", "nano-seg", "--points", "3000", "--repeats", "2",
+        "--runs", "1", "--out", str(tmp_path / "model"), "--json",
+    )  # fmt: skip
+    assert doc["parity"]["passed"] is True
+    assert set(doc["bench"]["stages"]) == {"preprocess", "projector", "backbone", "head"}
+    assert doc["bench"]["speedup_vs_torch"] > 0
+    assert (tmp_path / "model" / "manifest.json").is_file()
 
 
 def test_unknown_config_exits_non_zero_with_one_line(capsys):

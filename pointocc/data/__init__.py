@@ -1,0 +1,1 @@
+"""Data: synthetic scenes, real-data sources, augmentation."""
