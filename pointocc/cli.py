@@ -144,6 +144,29 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train import main_train
+
+    return main_train(args)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .data.sources import open_source
+    from .evaluate import eval_document, evaluate
+    from .metrics import format_table, save_json
+    from .model import load_checkpoint
+
+    model = load_checkpoint(args.checkpoint).eval()
+    source = open_source(args.data, model.config, "val")
+    log = (lambda s: print(s, file=sys.stderr)) if args.json else print
+    result = evaluate(model, source, log=log)
+    if args.save:
+        save_json(result, args.save)
+    doc = eval_document(result, model.config.task)
+    print(json.dumps(doc, indent=2) if args.json else format_table(result))
+    return 0
+
+
 def _add_points(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", default=None, help="point file (default: a generated sweep)")
     p.add_argument(
@@ -224,6 +247,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
+
+    sources = "synthetic[:N], folder:PATH[:GLOB] (nuscenes:, semantickitti: to come)"
+    p = sub.add_parser("train", help="train a config on a data source (torchrun for DDP)")
+    p.add_argument("--config", required=True, help=f"preset name ({names})")
+    p.add_argument("--data", required=True, help=f"training source: {sources}")
+    p.add_argument("--val", default=None, help="validation source (default for synthetic: 8 "
+                   "held-out scenes)")  # fmt: skip
+    p.add_argument("--out", required=True, help="folder for checkpoints and logs")
+    length = p.add_mutually_exclusive_group(required=True)
+    length.add_argument("--iters", type=int, help="optimizer steps")
+    length.add_argument("--epochs", type=int, help="passes over the source")
+    p.add_argument("--batch", type=int, default=1, help="frames per step per process")
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--warmup", type=int, default=500, help="linear warm-up iterations")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--imagenet", default=None, help="local ImageNet Swin-T weights file")
+    p.add_argument("--resume", default=None, help="checkpoint to continue from (e.g. OUT/last.pt)")
+    p.add_argument("--checkpoint-every", type=int, default=0, help="iterations (0: per epoch)")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--no-augment", action="store_true", help="no segmentation augmentation")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval", help="metrics of a checkpoint on a data source")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help=f"evaluation source: {sources}")
+    p.add_argument("--save", default=None, help="write the full result as JSON here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_eval)
     return parser
 
 

@@ -22,8 +22,12 @@ Conventions (SPEC.md sections 2, 7 and 9):
 - Boxes float32 [M, 7] = (x, y, z_bottom, length, width, height, yaw) of the instance classes
   1..10, length along the heading, yaw counter-clockwise from +x (the mmdet3d LiDAR convention).
 
-Cost, measured on a loaded 2-core CPU at the default sizes (512 x 512 x 40 grid, 32 x 1084 rays):
-about 0.35 s per scene (0.25-0.5 s), 27k-33k points per scene.
+Measured at the default sizes (512 x 512 x 40 grid, 32 x 1084 rays) on a shared 2-core CPU
+(load average about 1.8), seeds 0..29: 0.10 s per scene on average (0.08-0.13 s), 27.7k-33.1k
+points per scene (median 30.9k; a nuScenes key frame has about 34.7k, a quarter of them within
+1 m of the sensor, which this scene has no ego car to return). A scene's points show 13 classes
+(median; 9-16); the rarest, trailer and barrier, are in 42% and 58% of seeds 0..49, and seeds
+0..9 together cover all 16.
 """
 
 from __future__ import annotations
@@ -41,9 +45,12 @@ DRIVEABLE_SURFACE, OTHER_FLAT, SIDEWALK, TERRAIN, MANMADE, VEGETATION = range(11
 #: Elevation of the lowest and highest beam of the HDL-32E that nuScenes uses (degrees).
 BEAM_ELEVATION_RANGE_DEG = (-30.67, 10.67)
 SENSOR_HEIGHT = 1.84
+#: The OpenOccupancy grid (SPEC.md section 7): 0.2 m voxels, indexed [x, y, z].
+OCC_SIZE = (512, 512, 40)
+OCC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
-# Median raw intensity per class, read off a labelled nuScenes key frame (cars are dark but
-# vary a lot; cones and signs are retro-reflective). Index = class id.
+# Typical raw intensity per class, close to the medians of a labelled nuScenes key frame (cars
+# are dark but vary a lot per paint; cones and signs are retro-reflective). Index = class id.
 _INTENSITY = np.array(
     [0, 33, 25, 20, 12, 25, 20, 40, 60, 25, 22, 9, 14, 18, 30, 20, 12], dtype=np.float64
 )
@@ -87,15 +94,8 @@ class Scene:
 
 def make_scene(
     seed: int,
-    occ_size: tuple[int, int, int] = (512, 512, 40),
-    occ_range: tuple[float, float, float, float, float, float] = (
-        -51.2,
-        -51.2,
-        -5.0,
-        51.2,
-        51.2,
-        3.0,
-    ),
+    occ_size: tuple[int, int, int] = OCC_SIZE,
+    occ_range: tuple[float, float, float, float, float, float] = OCC_RANGE,
     beams: int = 32,
     azimuth_steps: int = 1084,
     max_range: float = 70.0,
@@ -363,7 +363,7 @@ _Pose = tuple[float, float, float, float]  # (x, y, z_bottom, yaw) of an object'
 
 
 class _Layout:
-    """Places the scene's solids on a street. Draws from its own generator in a fixed order."""
+    """Places the scene's solids on a street, drawing from the layout generator in a fixed order."""
 
     def __init__(self, rng: np.random.Generator, street: _Street) -> None:
         self.rng = rng
@@ -381,7 +381,8 @@ class _Layout:
 
     # -- primitives ---------------------------------------------------------------------------
 
-    def _intensity(self, cls: int, spread: float = 0.4) -> float:
+    def intensity(self, cls: int, spread: float = 0.4) -> float:
+        """A per-object base intensity: the class value times a log-normal factor."""
         return float(_INTENSITY[cls] * self.rng.lognormal(0.0, spread))
 
     def box(self, pose: _Pose, cls: int, inten: float, x: tuple, y: tuple, z: tuple) -> None:
@@ -450,7 +451,9 @@ class _Layout:
         self.circles = np.concatenate([self.circles, circles])
         return True
 
-    def place(self, pose: _Pose, cls: int, length: float, width: float, height: float, **kw):
+    def place(
+        self, pose: _Pose, cls: int, length: float, width: float, height: float, **kw
+    ) -> bool:
         """Claim room for an instance object and build its parts; False if there was no room."""
         if not self.claim(self.footprint(pose, length, width)):
             return False
@@ -465,6 +468,7 @@ class _Layout:
 
     def build(self) -> _Solids:
         self.construction_site()
+        self.divider()
         self.bus_stop()
         self.buildings()
         self.street_furniture()
@@ -499,6 +503,19 @@ class _Layout:
             v = sign * (st.half - 0.4 - rng.uniform(0.0, 0.3))
             self.place(self.pose(s, v), TRAFFIC_CONE, 0.4, 0.4, rng.uniform(0.5, 0.9))
 
+    def divider(self) -> None:
+        """On some wide roads without a median, a row of jersey barriers between the directions."""
+        rng, st = self.rng, self.st
+        if st.lanes < 2 or st.median > 0.0 or rng.random() > 0.35:
+            return
+        s = rng.uniform(-60.0, 20.0)
+        end = s + rng.uniform(15.0, 50.0)
+        while s < end:
+            if not st.in_cross(s, 1.0):
+                size = (rng.uniform(1.8, 2.6), rng.uniform(0.5, 0.6), rng.uniform(0.8, 1.0))
+                self.place(self.pose(s + 0.5 * size[0], 0.0), BARRIER, *size)
+            s += 2.7
+
     def bus_stop(self) -> None:
         """A bus at the kerb (in the parking lane if any) and a shelter on the sidewalk."""
         rng, st = self.rng, self.st
@@ -512,8 +529,9 @@ class _Layout:
         self.place(self.pose(s, v), BUS, *size)
         shelter = self.pose(s, st.half + st.lawn[1] + st.walk[1] - 0.9)
         if self.claim(self.footprint(shelter, 4.0, 1.4)):
-            glass = self._intensity(MANMADE)
-            self.box(shelter, MANMADE, glass, (-2.0, 2.0), (0.55, 0.7), (0.0, 2.4))
+            glass = self.intensity(MANMADE)
+            # Local +y points to the road here: the back wall stands on the far side.
+            self.box(shelter, MANMADE, glass, (-2.0, 2.0), (-0.7, -0.55), (0.0, 2.4))
             self.box(shelter, MANMADE, glass, (-2.0, 2.0), (-0.7, 0.7), (2.3, 2.5))
 
     def buildings(self) -> None:
@@ -555,7 +573,7 @@ class _Layout:
         half_l, half_d = 0.5 * length, 0.5 * depth
         top = st.kerb + 0.5 + height
         self.box(
-            pose, MANMADE, self._intensity(MANMADE), (-half_l, half_l), (-half_d, half_d), (0, top)
+            pose, MANMADE, self.intensity(MANMADE), (-half_l, half_l), (-half_d, half_d), (0, top)
         )
         self.lots.append((s, s + length, inner, inner + depth, sign))
         if setback > 2.0 and rng.random() < 0.35:
@@ -564,7 +582,7 @@ class _Layout:
             self.box(
                 hedge,
                 VEGETATION,
-                self._intensity(VEGETATION),
+                self.intensity(VEGETATION),
                 (-0.35 * length, 0.35 * length),
                 (-0.4, 0.4),
                 (-0.1, h),
@@ -574,9 +592,7 @@ class _Layout:
         pose = self.pose(s + 0.5 * length, sign * (edge + 0.8))
         height = self.rng.uniform(1.0, 2.5)
         half = 0.5 * length - 0.2
-        self.box(
-            pose, MANMADE, self._intensity(MANMADE), (-half, half), (-0.1, 0.1), (-0.1, height)
-        )
+        self.box(pose, MANMADE, self.intensity(MANMADE), (-half, half), (-0.1, 0.1), (-0.1, height))
 
     def street_furniture(self) -> None:
         """Lamp posts along both kerbs, traffic signs, and traffic lights at a cross street."""
@@ -603,7 +619,7 @@ class _Layout:
         if not self.claim(np.array([[pose[0], pose[1], 0.3]])):
             return
         height = rng.uniform(6.0, 9.0)
-        inten = self._intensity(MANMADE)
+        inten = self.intensity(MANMADE)
         self.cylinder(pose, MANMADE, inten, (0.0, 0.0), rng.uniform(0.08, 0.13), (-0.1, height))
         # Kerb-side poses face the traffic of their side, so local +y points over the road.
         reach = rng.uniform(1.0, 2.0)
@@ -614,14 +630,14 @@ class _Layout:
             return
         height = self.rng.uniform(2.2, 3.0)
         plate = float(self.rng.uniform(120.0, 250.0))  # retro-reflective sheeting
-        self.cylinder(pose, MANMADE, self._intensity(MANMADE), (0.0, 0.0), 0.04, (-0.1, height))
+        self.cylinder(pose, MANMADE, self.intensity(MANMADE), (0.0, 0.0), 0.04, (-0.1, height))
         self.box(pose, MANMADE, plate, (0.05, 0.1), (-0.35, 0.35), (height, height + 0.7))
 
     def traffic_light(self, pose: _Pose) -> None:
         if not self.claim(np.array([[pose[0], pose[1], 0.4]])):
             return
         height = self.rng.uniform(3.0, 4.5)
-        inten = self._intensity(MANMADE)
+        inten = self.intensity(MANMADE)
         self.cylinder(pose, MANMADE, inten, (0.0, 0.0), 0.1, (-0.1, height))
         self.box(pose, MANMADE, inten, (-0.2, 0.2), (-0.2, 0.2), (height, height + 1.0))
 
@@ -664,7 +680,7 @@ class _Layout:
         trunk = rng.uniform(1.6, 3.5)
         crown = rng.uniform(1.4, 3.2)
         crown_z = rng.uniform(1.2, 2.6)
-        inten = self._intensity(VEGETATION)
+        inten = self.intensity(VEGETATION)
         self.cylinder(pose, VEGETATION, inten, (0.0, 0.0), trunk_r, (-0.2, trunk + 0.3))
         centre = (pose[0], pose[1], pose[2] + trunk + 0.8 * crown_z)
         self.ellipsoid(centre, (crown, crown * rng.uniform(0.8, 1.2), crown_z), VEGETATION, inten)
@@ -676,10 +692,10 @@ class _Layout:
             return
         rz = self.rng.uniform(0.4, 1.0)
         centre = (pose[0], pose[1], pose[2] + 0.6 * rz)
-        self.ellipsoid(centre, (radius, radius, rz), VEGETATION, self._intensity(VEGETATION))
+        self.ellipsoid(centre, (radius, radius, rz), VEGETATION, self.intensity(VEGETATION))
 
     def traffic(self) -> None:
-        """Moving vehicles in every lane, bumper to bumper gaps drawn per scene density."""
+        """Moving vehicles in every lane, spaced by gaps drawn from a per-scene traffic density."""
         rng, st = self.rng, self.st
         density = rng.uniform(0.3, 1.0)
         kinds = [CAR, TRUCK, BUS, TRAILER, CONSTRUCTION_VEHICLE, MOTORCYCLE]
@@ -703,12 +719,14 @@ class _Layout:
                     s += size[0] * (2.0 if cls == TRAILER else 1.0)
                     s += rng.uniform(3.0, 12.0) + rng.exponential(20.0 / density)
 
-    def truck_with_trailer(self, s: float, v: float, yaw: float, size: tuple) -> None:
-        """A tractor (truck) pulling a trailer behind it along the lane."""
-        ahead = 1.0 if abs(yaw) < 1.0 else -1.0
+    def truck_with_trailer(self, s: float, v: float, yaw_offset: float, size: tuple) -> None:
+        """A tractor (truck) pulling a trailer (centred at station s) along the lane."""
+        ahead = 1.0 if abs(yaw_offset) < 1.0 else -1.0  # the lane's driving direction along s
         tractor = (self.rng.uniform(5.0, 6.5), size[1], self.rng.uniform(3.0, 3.6))
-        if self.place(self.pose(s + ahead * 0.5 * (size[0] + tractor[0]), v, yaw), TRUCK, *tractor):
-            self.place(self.pose(s - ahead * 0.8, v, yaw), TRAILER, *size)
+        if self.place(
+            self.pose(s + ahead * 0.5 * (size[0] + tractor[0]), v, yaw_offset), TRUCK, *tractor
+        ):
+            self.place(self.pose(s - ahead * 0.8, v, yaw_offset), TRAILER, *size)
 
     def parked(self) -> None:
         """Parked vehicles in the parking lanes, or a few on the lots beyond the sidewalk."""
@@ -802,7 +820,7 @@ class _Layout:
 
 
 def _car(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(CAR, 0.6)
+    paint = lay.intensity(CAR, 0.6)
     axle = 0.5 * ln - 0.8
     for x in (-axle, axle):
         lay.box(pose, CAR, paint, (x - 0.35, x + 0.35), (-0.5 * wd, 0.5 * wd), (0.0, 0.35))
@@ -818,7 +836,7 @@ def _car(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> Non
 
 
 def _truck(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(TRUCK)
+    paint = lay.intensity(TRUCK)
     y = (-0.5 * wd, 0.5 * wd)
     lay.box(pose, TRUCK, paint, (0.5 * ln - 2.3, 0.5 * ln), y, (0.5, min(ht, 3.1)))
     lay.box(pose, TRUCK, paint, (-0.5 * ln, 0.5 * ln - 2.5), y, (1.0, ht))
@@ -827,7 +845,7 @@ def _truck(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> N
 
 
 def _bus(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(BUS)
+    paint = lay.intensity(BUS)
     y = (-0.5 * wd, 0.5 * wd)
     lay.box(pose, BUS, paint, (-0.5 * ln, 0.5 * ln), y, (0.35, ht))
     for x in (0.5 * ln - 2.6, 1.6 - 0.5 * ln):
@@ -835,7 +853,7 @@ def _bus(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> Non
 
 
 def _trailer(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(TRAILER)
+    paint = lay.intensity(TRAILER)
     y = (-0.5 * wd, 0.5 * wd)
     lay.box(pose, TRAILER, paint, (-0.5 * ln, 0.5 * ln), y, (1.15, ht))
     lay.box(pose, TRAILER, paint, (0.4 - 0.5 * ln, 2.8 - 0.5 * ln), y, (0.0, 1.15))
@@ -850,7 +868,7 @@ def _trailer(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) ->
 
 
 def _construction(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(CONSTRUCTION_VEHICLE)
+    paint = lay.intensity(CONSTRUCTION_VEHICLE)
     lay.box(
         pose, CONSTRUCTION_VEHICLE, paint, (-0.5 * ln, 0.5 * ln), (-0.5 * wd, 0.5 * wd), (0.0, 1.0)
     )
@@ -871,7 +889,7 @@ def _two_wheeler(cls: int):
     def build(
         lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, rider: bool = False
     ) -> None:
-        paint = lay._intensity(cls)
+        paint = lay.intensity(cls)
         motor = cls == MOTORCYCLE
         wheel_h, body_w = (0.65, 0.25) if motor else (0.75, 0.06)
         lay.box(
@@ -893,7 +911,7 @@ def _two_wheeler(cls: int):
 
 
 def _pedestrian(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(PEDESTRIAN, 0.5)
+    paint = lay.intensity(PEDESTRIAN, 0.5)
     r = 0.5 * ln
     lay.cylinder(pose, PEDESTRIAN, paint, (0.0, 0.0), 0.75 * r, (0.0, 0.48 * ht))
     lay.cylinder(pose, PEDESTRIAN, paint, (0.0, 0.0), r, (0.48 * ht, 0.84 * ht))
@@ -901,7 +919,7 @@ def _pedestrian(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_)
 
 
 def _barrier(lay: _Layout, pose: _Pose, ln: float, wd: float, ht: float, **_) -> None:
-    paint = lay._intensity(BARRIER)
+    paint = lay.intensity(BARRIER)
     x = (-0.5 * ln, 0.5 * ln)
     lay.box(pose, BARRIER, paint, x, (-0.5 * wd, 0.5 * wd), (0.0, 0.3 * ht))
     lay.box(pose, BARRIER, paint, x, (-0.3 * wd, 0.3 * wd), (0.3 * ht, ht))
@@ -1082,10 +1100,11 @@ def _hit_cylinders(d: np.ndarray, p: np.ndarray) -> np.ndarray:
     ok = (disc >= 0) & (a > 1e-12) & (t_side > 0) & (z >= p[:, 2]) & (z <= p[:, 3])
     best = np.where(ok, t_side, np.inf)
     dz = np.where(np.abs(d[:, 2]) < 1e-12, 1e-12, d[:, 2])
-    for cap in (p[:, 2], p[:, 3]):
+    # A ray can only enter through the cap that faces it: the bottom going up, the top going down.
+    for cap, facing in ((p[:, 2], dz > 0), (p[:, 3], dz < 0)):
         t = cap / dz
         inside = (t * d[:, 0] - p[:, 0]) ** 2 + (t * d[:, 1] - p[:, 1]) ** 2 <= p[:, 4] ** 2
-        best = np.where(inside & (t > 0) & (t < best), t, best)
+        best = np.where(facing & inside & (t > 0) & (t < best), t, best)
     return best
 
 

@@ -1,0 +1,64 @@
+"""Evaluation: confusion matrices summed over a source, then the benchmark's metrics.
+
+Segmentation: nuScenes-lidarseg (17 x 17 over points, class 0 ignored, predictions in 1..16).
+Occupancy: OpenOccupancy (argmax of the upsampled logits on the full grid, every voxel with
+GT != 255 scored, geometry IoU of non-empty vs empty). Classes absent from the ground truth are
+reported as absent (None), not as IoU 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from pointocc_runtime.pipeline import labels_from_logits
+from pointocc_runtime.preprocess import prepare_points
+
+from .metrics import ConfusionMatrix, lidarseg_metrics, openoccupancy_metrics
+from .model import PointOcc, occupancy_labels
+
+
+def predict(model: PointOcc, points: np.ndarray) -> np.ndarray:
+    """uint8 labels: per point (seg, 1..16) or the dense occupancy grid (occ)."""
+    config = model.config
+    with torch.no_grad():
+        prepared = prepare_points(points, config)
+        if config.task == "seg":
+            return labels_from_logits(model.point_logits(prepared).cpu().numpy(), "seg")
+        coarse = model.occupancy_logits(model.tpv(prepared))
+        return occupancy_labels(coarse.cpu(), config.occ_coarse_ratio).numpy()
+
+
+def evaluate(
+    model: PointOcc, source: Sequence, log: Callable[[str], None] = lambda s: None
+) -> dict[str, Any]:
+    """Metrics of the model on every frame of a source (see `pointocc.metrics`)."""
+    config = model.config
+    was_training = model.training
+    model.eval()
+    cm = ConfusionMatrix(config.num_classes)
+    for i in range(len(source)):
+        frame = source[i]
+        pred = predict(model, frame.points)
+        if config.task == "seg":
+            if frame.point_labels is None:
+                raise ValueError(f"frame {frame.name} has no point labels to evaluate against")
+            cm.update(pred, frame.point_labels)
+        else:
+            if frame.occupancy is None:
+                raise ValueError(f"frame {frame.name} has no occupancy labels to evaluate against")
+            cm.update(pred, frame.occupancy, mask=frame.occupancy != 255)
+        log(f"  eval {i + 1}/{len(source)}")
+    model.train(was_training)
+    return lidarseg_metrics(cm) if config.task == "seg" else openoccupancy_metrics(cm)
+
+
+def eval_document(result: dict[str, Any], task: str) -> dict[str, Any]:
+    """The `pointocc eval --json` document: {"task", "miou", "iou", "geometry_iou" (occ)}."""
+    doc = {"task": task, "miou": result["miou"], "iou": result["iou"]}
+    if task == "occ":
+        doc["geometry_iou"] = result["geometry_iou"]
+    return doc
