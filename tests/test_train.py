@@ -1,0 +1,163 @@
+"""Training: schedule, exact resume, DDP equals a single process, learning, evaluation."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pointocc.cli import main
+from pointocc.data.augment import augment_points
+from pointocc.data.sources import FolderSource, SourceError, open_source
+from pointocc.model import load_checkpoint
+from pointocc.train import Trainer, TrainSettings, learning_rate
+from pointocc_runtime.config import get_config
+
+TESTS = Path(__file__).resolve().parent
+
+#: Biases followed (through linear maps only) by a batch-statistics BatchNorm: the point MLP's
+#: and the backbone output norms' (which feed the FPN's bias-free convs). The normalisation
+#: removes any constant shift, so their gradient is 0 in exact arithmetic and rounding noise in
+#: float32, which Adam's normalised step turns into lr-sized moves of arbitrary sign. They never
+#: affect an output.
+CANCELLED_BY_BATCHNORM = {f"lidar_tokenizer.point_mlp.{i}.bias" for i in (0, 1, 4, 7)} | {
+    f"lidar_backbone.norm{i}.bias" for i in (1, 2, 3)
+}
+
+
+def test_learning_rate_warms_up_linearly_then_decays_by_cosine():
+    s = TrainSettings(iters=1000, warmup_iters=100)
+    assert learning_rate(0, 1000, s) == pytest.approx(1e-5)
+    assert learning_rate(50, 1000, s) == pytest.approx(1e-5 + (2e-4 - 1e-5) / 2)
+    assert learning_rate(100, 1000, s) == pytest.approx(2e-4)
+    mid = 100 + 450
+    assert learning_rate(mid, 1000, s) == pytest.approx(1e-6 + 0.5 * (2e-4 - 1e-6))
+    assert learning_rate(1000, 1000, s) == pytest.approx(1e-6)
+    lrs = [learning_rate(i, 1000, s) for i in range(100, 1001)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))  # monotone after warm-up
+    assert math.isclose(max(lrs), 2e-4)
+
+
+def test_augmentation_is_a_rigid_xy_transform_with_scale_and_shift():
+    rng = np.random.default_rng(0)
+    points = rng.normal(0, 10, (500, 5)).astype(np.float32)
+    out = augment_points(points, np.random.default_rng(1))
+    assert np.array_equal(out[:, 3:], points[:, 3:])
+    # pairwise xy distances scale by one factor in [0.95, 1.05]; z differences are unchanged
+    d_in = np.linalg.norm(points[1:, :2] - points[:-1, :2], axis=1)
+    d_out = np.linalg.norm(out[1:, :2] - out[:-1, :2], axis=1)
+    ratio = d_out / d_in
+    assert 0.95 <= ratio.mean() <= 1.05 and np.ptp(ratio) < 1e-4
+    np.testing.assert_allclose(np.diff(out[:, 2]), np.diff(points[:, 2]), atol=1e-4)
+
+
+def _state(path):
+    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+
+
+def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path):
+    config = get_config("nano-seg")
+    source = open_source("synthetic:3", config)
+    settings = TrainSettings(iters=4, batch=2, warmup_iters=1, seed=0, log_every=100)
+    Trainer(config, source, tmp_path / "straight", settings, log=lambda s: None).fit()
+    Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None).fit(stop_after=2)
+    assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)["global_iter"] == 2
+    again = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
+    again.resume(tmp_path / "resumed" / "last.pt")
+    again.fit()
+    a, b = _state(tmp_path / "straight" / "last.pt"), _state(tmp_path / "resumed" / "last.pt")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    # and the weights did move
+    fresh = Trainer(config, source, tmp_path / "x", settings, log=lambda s: None).model
+    assert not torch.equal(fresh.state_dict()["tpv_aggregator.classifier.weight"],
+                           a["tpv_aggregator.classifier.weight"])  # fmt: skip
+
+
+def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path):
+    """torchrun, gloo: 2 ranks x 1 frame average their gradients exactly like 1 process x 2
+    frames; float32 all-reduce rounding leaves differences far below 1e-5."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    worker = str(TESTS / "ddp_worker.py")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+           "--master-port", "29533", worker, str(tmp_path / "ddp")]  # fmt: skip
+    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=600)
+    sys.path.insert(0, str(TESTS))
+    import ddp_worker
+
+    settings = TrainSettings(iters=3, batch=2, warmup_iters=1, seed=0, log_every=100)
+    single = Trainer(
+        ddp_worker.CONFIG, open_source("synthetic:4", ddp_worker.CONFIG), tmp_path / "one",
+        settings, log=lambda s: None,
+    )  # fmt: skip
+    single.fit()
+    a, b = _state(tmp_path / "ddp" / "last.pt"), _state(tmp_path / "one" / "last.pt")
+    for key in a:
+        if key in CANCELLED_BY_BATCHNORM:
+            continue
+        torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-4, msg=key)
+    # the skipped biases cannot change any output: the model computes the same logits
+    ddp_model = load_checkpoint(str(tmp_path / "ddp" / "last.pt"))
+    points = open_source("synthetic:1", ddp_worker.CONFIG, "val")[0].points
+    with torch.no_grad():
+        torch.testing.assert_close(ddp_model(points), single.model.eval()(points), atol=1e-4,
+                                   rtol=1e-4)  # fmt: skip
+
+
+def test_training_overfits_one_scene(tmp_path):
+    """30 steps on a single synthetic scene: the loss falls by more than a third."""
+    config = get_config("nano-seg")
+    source = open_source("synthetic:1", config)
+    settings = TrainSettings(iters=30, warmup_iters=3, lr=2e-3, augment=False, log_every=100)
+    Trainer(config, source, tmp_path, settings, log=lambda s: None).fit()
+    losses = [json.loads(line)["loss"] for line in open(tmp_path / "train_log.jsonl")]
+    assert len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.67 * np.mean(losses[:5]), losses
+
+
+def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["train", "--config", "nano-occ", "--data", "synthetic:2", "--val", "synthetic:1",
+               "--out", str(out), "--iters", "2", "--warmup", "1"])  # fmt: skip
+    assert rc == 0
+    assert {"last.pt", "train_log.jsonl", "eval_log.jsonl"} <= {p.name for p in out.iterdir()}
+    model = load_checkpoint(str(out / "last.pt"))
+    assert model.config == get_config("nano-occ")
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(out / "last.pt"), "--data", "synthetic:1",
+                 "--json"]) == 0  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) == {"task", "miou", "iou", "geometry_iou"}
+    assert doc["task"] == "occ" and len(doc["iou"]) == 16
+    assert 0 <= doc["geometry_iou"] <= 1
+    assert all(v is None or 0 <= v <= 1 for v in doc["iou"].values())
+
+
+def test_folder_source_reads_the_nuscenes_seq_layout():
+    from conftest import DATA
+
+    if not (DATA / "nuscenes_seq").is_dir():
+        pytest.skip("../shared/data/nuscenes_seq is absent")
+    train = FolderSource(DATA / "nuscenes_seq", "frame0[0-4]_points.bin")
+    assert len(train) == 5
+    frame = train[0]
+    assert frame.points.shape[1] == 4 and frame.point_labels.shape == (frame.points.shape[0],)
+    assert frame.point_labels.max() <= 16
+    val = open_source(f"folder:{DATA / 'nuscenes_seq'}:frame05*", get_config("nano-seg"))
+    assert len(val) == 1
+
+
+def test_bad_sources_are_refused_with_the_expected_forms(tmp_path):
+    config = get_config("nano-seg")
+    with pytest.raises(SourceError, match="expected synthetic"):
+        open_source("kitti:/x", config)
+    with pytest.raises(SourceError, match="no \\*_points.bin"):
+        open_source(f"folder:{tmp_path}", config)
+    with pytest.raises(SourceError, match="segmentation config"):
+        open_source(f"folder:{tmp_path}", get_config("nano-occ"))
