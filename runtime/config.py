@@ -278,6 +278,26 @@ def _occ(name: str, grid: tuple[int, int, int]) -> PointOccConfig:
     )
 
 
+def _nano(
+    name: str, task: str, grid: tuple[int, int, int], groups: int, zero_floor: tuple[bool, ...]
+) -> PointOccConfig:
+    """A tiny variant: 16-wide Swin with depths 2-2-2-2, C = 32, 32-wide neck, 128x128x16 grid."""
+    return PointOccConfig(
+        name=name,
+        task=task,
+        grid_size=grid,
+        point_channels=32,
+        groups=groups,
+        pool_zero_floor=zero_floor,
+        embed_dims=16,
+        depths=(2, 2, 2, 2),
+        num_heads=(1, 2, 4, 8),
+        neck_channels=32,
+        head_hidden=64,
+        occ_size=(128, 128, 16),
+    )
+
+
 PRESETS: dict[str, PointOccConfig] = {
     # Paper Table 1: OpenOccupancy, key frame + 10 sweeps, C = 128, K = 8 (the released config).
     "occ": _occ("occ", (480, 360, 32)),
@@ -296,34 +316,8 @@ PRESETS: dict[str, PointOccConfig] = {
     # Tiny variants for CI and CPU training. They keep every code path of the paper configs:
     # pooling with zero floor (occ) and a dropped remainder (seg: phi 44 / 8 -> 5, drops 4 cells),
     # window padding (no size is a multiple of 7) and shift masks (sizes above the window), FPN.
-    "nano-occ": PointOccConfig(
-        name="nano-occ",
-        task="occ",
-        grid_size=(64, 48, 8),
-        point_channels=32,
-        groups=4,
-        pool_zero_floor=(False, True, True),
-        embed_dims=16,
-        depths=(2, 2, 2, 2),
-        num_heads=(1, 2, 4, 8),
-        neck_channels=32,
-        head_hidden=64,
-        occ_size=(128, 128, 16),
-    ),
-    "nano-seg": PointOccConfig(
-        name="nano-seg",
-        task="seg",
-        grid_size=(64, 44, 16),
-        point_channels=32,
-        groups=8,
-        pool_zero_floor=(False, False, False),
-        embed_dims=16,
-        depths=(2, 2, 2, 2),
-        num_heads=(1, 2, 4, 8),
-        neck_channels=32,
-        head_hidden=64,
-        occ_size=(128, 128, 16),
-    ),
+    "nano-occ": _nano("nano-occ", "occ", (64, 48, 8), groups=4, zero_floor=(False, True, True)),
+    "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8, zero_floor=(False, False, False)),
 }
 
 

@@ -19,6 +19,9 @@ import numpy as np
 def main(model_dir: str) -> int:
     assert importlib.util.find_spec("torch") is None, "torch is installed in this environment"
 
+    import pointocc.data.nuscenes
+    import pointocc.data.sources
+    import pointocc.data.synthetic  # noqa: F401  (packaged, and torch-free)
     from pointocc.cli import main as cli
     from pointocc_runtime import Pipeline, toy_sweep
 

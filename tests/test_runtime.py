@@ -69,17 +69,11 @@ def test_parity_on_a_generated_sweep(exported, name):
     assert doc["passed"] is True
 
 
-def test_parity_on_a_real_key_frame(exported, real_keyframe):
-    path, model = exported("nano-seg")
-    doc = parity(model, path, real_keyframe, repeats=2)
-    assert all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values()), doc["graphs"]
-    assert doc["label_agreement"] >= MIN_LABEL_AGREEMENT
-    assert doc["deterministic"] and doc["threads_equal"]
-
-
-def test_parity_on_a_real_10_sweep_cloud(exported, real_sweeps):
-    path, model = exported("nano-occ")
-    doc = parity(model, path, real_sweeps, repeats=2)
+@pytest.mark.parametrize("name, scan", [("nano-seg", "real_keyframe"), ("nano-occ", "real_sweeps")])
+def test_parity_on_real_scans(exported, request, name, scan):
+    """A real nuScenes key frame (34,688 points) and 10-sweep cloud (271,156 points)."""
+    path, model = exported(name)
+    doc = parity(model, path, request.getfixturevalue(scan), repeats=2)
     assert all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values()), doc["graphs"]
     assert doc["label_agreement"] >= MIN_LABEL_AGREEMENT
     assert doc["deterministic"] and doc["threads_equal"]

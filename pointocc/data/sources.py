@@ -5,8 +5,18 @@
     folder:PATH[:GLOB]        every `*_points.bin` (float32 x 4) or `*.pcd.bin` (float32 x 5) under
                               PATH matching GLOB (default "*"), with its `*_lidarseg16.bin` (uint8,
                               16-class ids, 0 = ignore) beside it; segmentation only
-    nuscenes:DATAROOT[:VER]   not available yet (needs the devkit tables; see the README)
-    semantickitti:PATH        not available yet
+    nuscenes:DATAROOT[:VERSION[:OCCROOT]]
+                              the LIDAR_TOP key frames of the nuScenes tables DATAROOT/VERSION
+                              (default v1.0-trainval), split by scene (train / val; mini_train /
+                              mini_val on v1.0-mini; DATAROOT/VERSION/splits.json when present).
+                              Segmentation configs: key frame only, lidarseg labels mapped to the
+                              16 classes. Occupancy configs: the key frame + 10 earlier sweeps,
+                              with the OpenOccupancy ground truth under OCCROOT (required,
+                              OCCROOT/scene_<scene token>/occupancy/<lidar token>.npy)
+    semantickitti:PATH[:SEQUENCES]
+                              SemanticKITTI scans with 19-class labels; PATH holds sequences/ or
+                              *.bin + *.label; SEQUENCES comma-separated (default 00-07,09,10 for
+                              training, 08 for evaluation); segmentation only
 
 A frame is numpy only: points, optional per-point labels, optional dense occupancy labels.
 """
@@ -129,11 +139,53 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
                 f"nano-seg), not {config.name!r}"
             )
         return FolderSource(path, pattern or "*")
-    if kind in ("nuscenes", "semantickitti"):
-        raise SourceError(
-            f"the {kind} source is not available in this version; use synthetic[:N] or "
-            "folder:PATH[:GLOB]"
-        )
+    if kind == "nuscenes":
+        from .nuscenes import OPENOCCUPANCY_SIZE, NuScenesSource
+
+        dataroot, _, rest = rest.partition(":")
+        version, _, occ_root = rest.partition(":")
+        if not dataroot:
+            raise SourceError("nuscenes source needs a path: nuscenes:DATAROOT[:VERSION[:OCCROOT]]")
+        version = version or "v1.0-trainval"
+        if config.task == "seg":
+            if occ_root:
+                raise SourceError(f"{spec}: OCCROOT is for occupancy configs, not {config.name!r}")
+            source = NuScenesSource(dataroot, version, split, sweeps=0)
+            if not source.has_lidarseg:
+                raise SourceError(
+                    f"{dataroot}/{version} has no lidarseg.json: segmentation needs the "
+                    "nuScenes-lidarseg labels"
+                )
+            return source
+        if not occ_root:
+            raise SourceError(
+                f"occupancy config {config.name!r} needs the OpenOccupancy ground truth: "
+                "nuscenes:DATAROOT:VERSION:OCCROOT"
+            )
+        if tuple(config.occ_size) != OPENOCCUPANCY_SIZE:
+            raise SourceError(
+                f"OpenOccupancy labels are {OPENOCCUPANCY_SIZE} voxels but {config.name!r} "
+                f"predicts {tuple(config.occ_size)}; use a config with that occ_size"
+            )
+        return NuScenesSource(dataroot, version, split, sweeps=10, occupancy_root=occ_root)
+    if kind == "semantickitti":
+        from .semantickitti import TRAIN_SEQUENCES, VAL_SEQUENCES, SemanticKittiSource
+
+        if not rest:
+            raise SourceError("semantickitti source needs a path: semantickitti:PATH[:SEQUENCES]")
+        if config.task != "seg":
+            raise SourceError(
+                "SemanticKITTI carries per-point labels only: use a segmentation config, not "
+                f"{config.name!r}"
+            )
+        path, _, seqs = rest.partition(":")
+        if seqs:
+            sequences = [s for s in seqs.split(",") if s]
+        elif (Path(path) / "sequences").is_dir():
+            sequences = list(TRAIN_SEQUENCES if split == "train" else VAL_SEQUENCES)
+        else:
+            sequences = None
+        return SemanticKittiSource(path, sequences)
     raise SourceError(
         f"unknown data source {spec!r}; expected synthetic[:N], folder:PATH[:GLOB], "
         "nuscenes:DATAROOT[:VERSION] or semantickitti:PATH"

@@ -1,0 +1,675 @@
+"""nuScenes readers: lidarseg / panoptic labels, OpenOccupancy ground truth, multi-sweep merging.
+
+The helpers are numpy only. `NuScenesSource` reads the nuScenes json tables (the v1.0-* folders)
+directly with `json`, so it needs neither the nuscenes-devkit nor its dependencies; the devkit is
+only used, when it is importable, to resolve the official trainval / test scene splits.
+
+Conventions (nuScenes):
+    - point files `.pcd.bin`: float32 x 5 (x, y, z, intensity 0..255, ring 0..31) (LiDAR frame);
+    - poses and calibrations: dicts with `translation` [3] (metres) and `rotation` quaternion
+      [w, x, y, z]; `calibrated_sensor` maps sensor -> ego, `ego_pose` maps ego -> global;
+    - timestamps in microseconds.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .sources import Frame, SourceError
+
+#: The 32 nuScenes-lidarseg general classes, in the order of their lidarseg index (0..31).
+NUSCENES_GENERAL_CLASSES: tuple[str, ...] = (
+    "noise",
+    "animal",
+    "human.pedestrian.adult",
+    "human.pedestrian.child",
+    "human.pedestrian.construction_worker",
+    "human.pedestrian.personal_mobility",
+    "human.pedestrian.police_officer",
+    "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair",
+    "movable_object.barrier",
+    "movable_object.debris",
+    "movable_object.pushable_pullable",
+    "movable_object.trafficcone",
+    "static_object.bicycle_rack",
+    "vehicle.bicycle",
+    "vehicle.bus.bendy",
+    "vehicle.bus.rigid",
+    "vehicle.car",
+    "vehicle.construction",
+    "vehicle.emergency.ambulance",
+    "vehicle.emergency.police",
+    "vehicle.motorcycle",
+    "vehicle.trailer",
+    "vehicle.truck",
+    "flat.driveable_surface",
+    "flat.other",
+    "flat.sidewalk",
+    "flat.terrain",
+    "static.manmade",
+    "static.other",
+    "static.vegetation",
+    "vehicle.ego",
+)
+
+#: The 16 challenge classes (1..16; 0 = ignore).
+NUSCENES16_CLASSES: tuple[str, ...] = (
+    "barrier",
+    "bicycle",
+    "bus",
+    "car",
+    "construction_vehicle",
+    "motorcycle",
+    "pedestrian",
+    "traffic_cone",
+    "trailer",
+    "truck",
+    "driveable_surface",
+    "other_flat",
+    "sidewalk",
+    "terrain",
+    "manmade",
+    "vegetation",
+)
+
+#: General class name -> challenge class id (0 = ignored). Every general class is listed.
+GENERAL_TO_16: dict[str, int] = {
+    "noise": 0,
+    "animal": 0,
+    "human.pedestrian.adult": 7,
+    "human.pedestrian.child": 7,
+    "human.pedestrian.construction_worker": 7,
+    "human.pedestrian.personal_mobility": 0,
+    "human.pedestrian.police_officer": 7,
+    "human.pedestrian.stroller": 0,
+    "human.pedestrian.wheelchair": 0,
+    "movable_object.barrier": 1,
+    "movable_object.debris": 0,
+    "movable_object.pushable_pullable": 0,
+    "movable_object.trafficcone": 8,
+    "static_object.bicycle_rack": 0,
+    "vehicle.bicycle": 2,
+    "vehicle.bus.bendy": 3,
+    "vehicle.bus.rigid": 3,
+    "vehicle.car": 4,
+    "vehicle.construction": 5,
+    "vehicle.emergency.ambulance": 0,
+    "vehicle.emergency.police": 0,
+    "vehicle.motorcycle": 6,
+    "vehicle.trailer": 9,
+    "vehicle.truck": 10,
+    "flat.driveable_surface": 11,
+    "flat.other": 12,
+    "flat.sidewalk": 13,
+    "flat.terrain": 14,
+    "static.manmade": 15,
+    "static.other": 0,
+    "static.vegetation": 16,
+    "vehicle.ego": 0,
+}
+
+#: The official general-index -> challenge-class table, used when no category.json is given.
+OFFICIAL_GENERAL_TO_16: tuple[int, ...] = (
+    0, 0, 7, 7, 7, 0, 7, 0, 0, 1, 0, 0, 8, 0, 2, 3, 3, 4, 5, 0, 0, 6, 9, 10, 11, 12, 13, 14, 15, 0,
+    16, 0,
+)  # fmt: skip
+
+#: OpenOccupancy-nuScenes grid size [x, y, z] (0.2 m voxels over [-51.2, -51.2, -5, 51.2, 51.2, 3]).
+OPENOCCUPANCY_SIZE: tuple[int, int, int] = (512, 512, 40)
+
+#: Scene names of the v1.0-mini splits.
+MINI_SPLITS: dict[str, tuple[str, ...]] = {
+    "mini_train": (
+        "scene-0061",
+        "scene-0553",
+        "scene-0655",
+        "scene-0757",
+        "scene-0796",
+        "scene-1077",
+        "scene-1094",
+        "scene-1100",
+    ),
+    "mini_val": ("scene-0103", "scene-0916"),
+}
+
+LIDAR_CHANNEL = "LIDAR_TOP"
+
+
+# ------------------------------------------------------------------------------------------------
+# Labels
+
+
+def _mapping_table(category: str | Path | Sequence[Any] | None) -> np.ndarray:
+    """The general-index -> 16-class lookup table (uint8 [K]) built from `category`."""
+    if category is None:
+        return np.asarray(OFFICIAL_GENERAL_TO_16, np.uint8)
+    if isinstance(category, (str, Path)):
+        with open(category) as f:
+            category = json.load(f)
+    records = list(category)
+    if not records:
+        raise ValueError("category table is empty; expected category.json records or class names")
+    if all(isinstance(r, str) for r in records):
+        pairs = list(enumerate(records))
+    elif all(isinstance(r, Mapping) for r in records):
+        missing = [r.get("name", "?") for r in records if "index" not in r]
+        if missing:
+            raise ValueError(
+                f"category.json records need a lidarseg 'index'; missing for {missing[:3]} "
+                "(a nuScenes release before lidarseg?)"
+            )
+        pairs = [(int(r["index"]), str(r["name"])) for r in records]
+    else:
+        raise ValueError(
+            "expected a path to category.json, its list of records, or a list of class names; "
+            f"found elements of type {sorted({type(r).__name__ for r in records})}"
+        )
+    unknown = sorted(name for _, name in pairs if name not in GENERAL_TO_16)
+    if unknown:
+        raise ValueError(
+            f"unknown nuScenes general classes {unknown}; expected names like "
+            f"{NUSCENES_GENERAL_CLASSES[:2]}"
+        )
+    indices = [i for i, _ in pairs]
+    if min(indices) < 0 or len(set(indices)) != len(indices):
+        raise ValueError(f"category indices must be distinct and >= 0, found {sorted(indices)}")
+    table = np.zeros(max(indices) + 1, np.uint8)
+    for i, name in pairs:
+        table[i] = GENERAL_TO_16[name]
+    return table
+
+
+def lidarseg_16_from_general(
+    labels: np.ndarray, category_json_or_names: str | Path | Sequence[Any] | None = None
+) -> np.ndarray:
+    """Map nuScenes-lidarseg general-class labels to the 16 challenge classes, by class name.
+
+    Args:
+        labels: integer [N], general class indices (the `_lidarseg.bin` content, uint8).
+        category_json_or_names: the path of category.json, its list of records (each with `name`
+            and lidarseg `index`), or the class names in index order. None uses the official
+            index table `OFFICIAL_GENERAL_TO_16`.
+
+    Returns:
+        uint8 [N], challenge class ids 1..16, 0 = ignore.
+
+    Raises:
+        ValueError: an unknown class name, or a label without a category.
+    """
+    table = _mapping_table(category_json_or_names)
+    labels = np.asarray(labels)
+    if labels.size and (labels.min() < 0 or labels.max() >= len(table)):
+        raise ValueError(
+            f"labels must be general class indices 0..{len(table) - 1}, found "
+            f"{int(labels.min())}..{int(labels.max())}"
+        )
+    return table[labels.astype(np.int64)]
+
+
+def read_lidarseg(path: str | Path) -> np.ndarray:
+    """Read a `_lidarseg.bin` file: uint8 [N] general class indices."""
+    return np.fromfile(path, np.uint8)
+
+
+def panoptic_semantic(npz: str | Path | Mapping[str, np.ndarray] | np.ndarray) -> np.ndarray:
+    """The general semantic class of every point of a nuScenes-panoptic label.
+
+    Args:
+        npz: a `_panoptic.npz` path, its loaded mapping (key `data`), or the uint16 [N] array of
+            class * 1000 + instance.
+
+    Returns:
+        uint8 [N], general class indices (feed to `lidarseg_16_from_general`).
+    """
+    if isinstance(npz, (str, Path)):
+        with np.load(npz) as f:
+            if "data" not in f:
+                raise ValueError(f"{npz}: expected key 'data' in a panoptic npz, found {f.files}")
+            data = f["data"]
+    elif isinstance(npz, np.ndarray):
+        data = npz
+    else:
+        if "data" not in npz:
+            raise ValueError(f"expected key 'data' in a panoptic npz, found {list(npz)}")
+        data = npz["data"]
+    data = np.asarray(data)
+    if data.ndim != 1 or not np.issubdtype(data.dtype, np.integer):
+        raise ValueError(f"panoptic data must be integer [N], found {data.dtype} {data.shape}")
+    semantic = data.astype(np.int64) // 1000
+    if semantic.size and semantic.max() > 255:
+        raise ValueError(f"panoptic class {int(semantic.max())} does not fit a general class id")
+    return semantic.astype(np.uint8)
+
+
+def panoptic_instance(npz_data: np.ndarray) -> np.ndarray:
+    """The instance id (0..999) of every point of a panoptic `data` array (uint16 [N])."""
+    return (np.asarray(npz_data).astype(np.int64) % 1000).astype(np.uint16)
+
+
+def openoccupancy_dense(
+    rows: np.ndarray, size: tuple[int, int, int] = OPENOCCUPANCY_SIZE
+) -> np.ndarray:
+    """Dense OpenOccupancy labels from its sparse `[z, y, x, cls]` rows.
+
+    Voxels without a row are empty (0); class 0 (noise) becomes 255 (ignore). When several rows
+    name the same voxel the most frequent class wins, ties going to the smallest class id.
+
+    Args:
+        rows: integer [N, 4], rows [z, y, x, cls] (the `occupancy/<lidar_token>.npy` content).
+        size: grid size [X, Y, Z].
+
+    Returns:
+        uint8 [X, Y, Z], 0 = empty, 1..16 classes, 255 = ignore.
+    """
+    rows = np.asarray(rows)
+    if rows.ndim != 2 or rows.shape[1] != 4:
+        raise ValueError(f"OpenOccupancy rows must be [N, 4] (z, y, x, cls), found {rows.shape}")
+    sx, sy, sz = size
+    out = np.zeros((sx, sy, sz), np.uint8)
+    if rows.shape[0] == 0:
+        return out
+    rows = rows.astype(np.int64)
+    z, y, x, cls = rows.T
+    for name, v, n in (("x", x, sx), ("y", y, sy), ("z", z, sz)):
+        if v.min() < 0 or v.max() >= n:
+            raise ValueError(
+                f"OpenOccupancy {name} indices must be in 0..{n - 1} for a grid of {size}, found "
+                f"{int(v.min())}..{int(v.max())}"
+            )
+    if cls.min() < 0 or cls.max() >= 255:
+        raise ValueError(f"OpenOccupancy classes must be in 0..254, found {cls.min()}..{cls.max()}")
+    voxel = (x * sy + y) * sz + z
+    pairs, counts = np.unique(voxel * 256 + cls, return_counts=True)
+    pv, pc = pairs // 256, pairs % 256
+    order = np.lexsort((pc, -counts, pv))  # per voxel: most rows first, then smallest class
+    pv, pc = pv[order], pc[order]
+    first = np.ones(len(pv), bool)
+    first[1:] = pv[1:] != pv[:-1]
+    winner = pc[first]
+    out.reshape(-1)[pv[first]] = np.where(winner == 0, 255, winner).astype(np.uint8)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Geometry
+
+
+def quaternion_matrix(q: Sequence[float]) -> np.ndarray:
+    """Rotation matrix (float64 [3, 3]) of a quaternion [w, x, y, z] (normalised first)."""
+    q = np.asarray(q, np.float64)
+    if q.shape != (4,):
+        raise ValueError(f"a quaternion must be [w, x, y, z], found shape {q.shape}")
+    norm = np.linalg.norm(q)
+    if norm == 0:
+        raise ValueError("a zero quaternion is not a rotation")
+    w, x, y, z = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def pose_matrix(pose: Mapping[str, Any], inverse: bool = False) -> np.ndarray:
+    """Homogeneous float64 [4, 4] of a `{translation, rotation}` record (child -> parent frame).
+
+    Args:
+        pose: a `calibrated_sensor` or `ego_pose` record (translation [3], rotation [w, x, y, z]).
+        inverse: return the parent -> child transform instead.
+    """
+    for key in ("translation", "rotation"):
+        if key not in pose:
+            raise ValueError(f"a pose needs 'translation' and 'rotation', found keys {list(pose)}")
+    r = quaternion_matrix(pose["rotation"])
+    t = np.asarray(pose["translation"], np.float64).reshape(3)
+    m = np.eye(4)
+    if inverse:
+        m[:3, :3], m[:3, 3] = r.T, -r.T @ t
+    else:
+        m[:3, :3], m[:3, 3] = r, t
+    return m
+
+
+def sweep_to_key_matrix(
+    sweep_calib: Mapping[str, Any],
+    sweep_pose: Mapping[str, Any],
+    key_pose: Mapping[str, Any],
+    key_calib: Mapping[str, Any],
+) -> np.ndarray:
+    """float64 [4, 4]: sweep LiDAR -> sweep ego -> global -> key ego -> key LiDAR."""
+    return (
+        pose_matrix(key_calib, inverse=True)
+        @ pose_matrix(key_pose, inverse=True)
+        @ pose_matrix(sweep_pose)
+        @ pose_matrix(sweep_calib)
+    )
+
+
+def transform_sweep(
+    points: np.ndarray,
+    sweep_calib: Mapping[str, Any],
+    sweep_pose: Mapping[str, Any],
+    key_pose: Mapping[str, Any],
+    key_calib: Mapping[str, Any],
+) -> np.ndarray:
+    """Move a sweep's points into the key frame's LiDAR frame.
+
+    Args:
+        points: float [N, C >= 3], x, y, z in the sweep's LiDAR frame, then any features.
+        sweep_calib: the sweep's `calibrated_sensor` record (LiDAR -> ego).
+        sweep_pose: the sweep's `ego_pose` record (ego -> global).
+        key_pose: the key frame's `ego_pose` record.
+        key_calib: the key frame's `calibrated_sensor` record.
+
+    Returns:
+        float32 [N, C], x, y, z in the key frame's LiDAR frame; other columns unchanged.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be [N, C >= 3], found {points.shape}")
+    m = sweep_to_key_matrix(sweep_calib, sweep_pose, key_pose, key_calib)
+    out = np.array(points, np.float32)
+    out[:, :3] = points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    return out
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """One earlier LiDAR sweep, in its own sensor frame.
+
+    Attributes:
+        points: float32 [N, C >= 4], x, y, z, intensity, ... in the sweep's LiDAR frame.
+        time_lag: key-frame time minus sweep time, in seconds (>= 0).
+        calib: the sweep's `calibrated_sensor` record.
+        pose: the sweep's `ego_pose` record.
+    """
+
+    points: np.ndarray
+    time_lag: float
+    calib: Mapping[str, Any]
+    pose: Mapping[str, Any]
+
+
+def remove_close(points: np.ndarray, radius: float = 1.0) -> np.ndarray:
+    """Drop points with |x| < radius and |y| < radius (the devkit's square test, not a circle)."""
+    close = (np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius)
+    return points[~close]
+
+
+def merge_sweeps(
+    key_points: np.ndarray,
+    sweeps: Sequence[Sweep],
+    *,
+    key_calib: Mapping[str, Any],
+    key_pose: Mapping[str, Any],
+    min_distance: float = 1.0,
+) -> np.ndarray:
+    """Stack a key frame and its earlier sweeps in the key frame's LiDAR frame.
+
+    Sweep points with |x| < min_distance and |y| < min_distance in their own sensor frame are
+    dropped first (as the devkit's multi-sweep loader does); key-frame points are all kept, so
+    per-point key-frame labels stay aligned with the first rows.
+
+    Args:
+        key_points: float [N0, C >= 4], x, y, z, intensity, ... in the key LiDAR frame.
+        sweeps: the earlier sweeps, any order (the output keeps it).
+        key_calib: the key frame's `calibrated_sensor` record.
+        key_pose: the key frame's `ego_pose` record.
+        min_distance: half-side of the square around each sweep's sensor whose points are dropped.
+
+    Returns:
+        float32 [N0 + sum(Ni), 5]: x, y, z, intensity, time lag in seconds (0 for key points).
+    """
+    key_points = np.asarray(key_points)
+    if key_points.ndim != 2 or key_points.shape[1] < 4:
+        raise ValueError(
+            f"key points must be [N, C >= 4] (x, y, z, intensity), found {key_points.shape}"
+        )
+    parts = [np.concatenate([key_points[:, :4], np.zeros((len(key_points), 1))], 1)]
+    for i, sweep in enumerate(sweeps):
+        pts = np.asarray(sweep.points)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            raise ValueError(f"sweep {i}: points must be [N, C >= 4], found {pts.shape}")
+        if sweep.time_lag < 0:
+            raise ValueError(f"sweep {i}: time lag must be >= 0 s, found {sweep.time_lag}")
+        pts = remove_close(pts[:, :4], min_distance)
+        pts = transform_sweep(pts, sweep.calib, sweep.pose, key_pose, key_calib)
+        parts.append(np.concatenate([pts, np.full((len(pts), 1), sweep.time_lag)], 1))
+    return np.concatenate(parts, 0).astype(np.float32)
+
+
+def read_pcd_bin(path: str | Path) -> np.ndarray:
+    """Read a nuScenes `.pcd.bin` point file: float32 [N, 5] (x, y, z, intensity, ring)."""
+    points = np.fromfile(path, np.float32)
+    if points.size % 5:
+        raise SourceError(f"{path}: {points.size} floats is not a whole number of 5-float points")
+    return points.reshape(-1, 5)
+
+
+# ------------------------------------------------------------------------------------------------
+# The dataset
+
+
+def _load_table(folder: Path, name: str, required: bool = True) -> list[dict[str, Any]] | None:
+    path = folder / f"{name}.json"
+    if not path.is_file():
+        if required:
+            raise SourceError(f"nuScenes table {path} is missing")
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _by_token(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    return {r["token"]: r for r in records}
+
+
+def split_scene_names(
+    split: str | Sequence[str] | None, version: str, table_dir: Path
+) -> list[str]:
+    """Scene names of a split.
+
+    Args:
+        split: None or "all" (every scene); an explicit list of scene names; a name listed in
+            `<dataroot>/<version>/splits.json` (a custom split file, as the devkit reads it);
+            "train"/"val" on v1.0-mini (the mini_train / mini_val scenes), "mini_train",
+            "mini_val"; otherwise an official split name, resolved by the nuscenes-devkit.
+        version: the table version, e.g. "v1.0-trainval".
+        table_dir: `<dataroot>/<version>`.
+    """
+    if split is None or split == "all":
+        return []
+    if not isinstance(split, str):
+        return list(split)
+    custom = table_dir / "splits.json"
+    if custom.is_file():
+        with open(custom) as f:
+            names = json.load(f)
+        if split in names:
+            return list(names[split])
+    if "mini" in version and split in ("train", "val"):
+        split = f"mini_{split}"
+    if split in MINI_SPLITS:
+        return list(MINI_SPLITS[split])
+    if version.endswith("test") and split == "test":
+        return []
+    try:
+        from nuscenes.utils.splits import create_splits_scenes
+    except ImportError as e:
+        raise SourceError(
+            f"nuScenes split {split!r} of {version}: the official scene lists come from the "
+            f"nuscenes-devkit, which could not be imported ({e}); install it "
+            "(pip install 'pointocc[nuscenes]') or write "
+            f'{custom} as {{"{split}": [scene names]}}'
+        ) from e
+    splits = create_splits_scenes()
+    if split not in splits:
+        raise SourceError(f"unknown nuScenes split {split!r}; expected one of {sorted(splits)}")
+    return list(splits[split])
+
+
+class NuScenesSource(Sequence):
+    """The LIDAR_TOP key frames of a nuScenes release, optionally with earlier sweeps merged.
+
+    Reads the json tables of `<dataroot>/<version>` (scene, sample, sample_data, ego_pose,
+    calibrated_sensor, sensor; lidarseg and category when present). Frames follow the scene order
+    of scene.json and the sample chain of each scene.
+
+    Each Frame has:
+        - points: float32 [N, 5]. With sweeps=0, the key frame's `.pcd.bin` as stored (x, y, z,
+          intensity, ring). With sweeps > 0, the key frame followed by up to `sweeps` earlier
+          LIDAR_TOP sweeps (following `prev`, across key frames, as the devkit and mmdet3d do),
+          merged into the key LiDAR frame by `merge_sweeps`: the fifth column is the time lag in
+          seconds, 0 for key-frame points.
+        - point_labels: uint8 [N] 16-class ids from lidarseg (sweep points 0 = ignore), or None
+          when the release has no lidarseg labels.
+        - occupancy: uint8 `occ_size` from OpenOccupancy (`<occupancy_root>/scene_<scene token>/
+          occupancy/<lidar token>.npy`), or None without `occupancy_root`.
+
+    Args:
+        dataroot: the nuScenes folder (holding samples/, sweeps/, lidarseg/ and the version folder).
+        version: table folder, e.g. "v1.0-trainval" or "v1.0-mini".
+        split: see `split_scene_names`.
+        sweeps: how many earlier sweeps to merge (0 = key frame only; 10 for occupancy).
+        occupancy_root: the OpenOccupancy ground-truth folder, or None.
+        occ_size: the OpenOccupancy grid size.
+    """
+
+    def __init__(
+        self,
+        dataroot: str | Path,
+        version: str = "v1.0-trainval",
+        split: str | Sequence[str] | None = "train",
+        sweeps: int = 0,
+        occupancy_root: str | Path | None = None,
+        occ_size: tuple[int, int, int] = OPENOCCUPANCY_SIZE,
+    ):
+        self.dataroot = Path(dataroot)
+        self.version = version
+        self.sweeps = int(sweeps)
+        if self.sweeps < 0:
+            raise SourceError(f"sweeps must be >= 0, found {sweeps}")
+        self.occupancy_root = Path(occupancy_root) if occupancy_root is not None else None
+        if self.occupancy_root is not None and not self.occupancy_root.is_dir():
+            raise SourceError(f"OpenOccupancy folder {self.occupancy_root} is not a directory")
+        self.occ_size = tuple(occ_size)
+        table_dir = self.dataroot / version
+        if not table_dir.is_dir():
+            raise SourceError(f"nuScenes tables {table_dir} not found (dataroot/version)")
+
+        scenes = _load_table(table_dir, "scene")
+        samples = _by_token(_load_table(table_dir, "sample"))
+        sensors = _by_token(_load_table(table_dir, "sensor"))
+        calibs = _by_token(_load_table(table_dir, "calibrated_sensor"))
+        lidar_calibs = {
+            t: c
+            for t, c in calibs.items()
+            if sensors[c["sensor_token"]]["channel"] == LIDAR_CHANNEL
+        }
+        self.calibs = lidar_calibs
+        self.sample_data = {
+            r["token"]: r
+            for r in _load_table(table_dir, "sample_data")
+            if r["calibrated_sensor_token"] in lidar_calibs
+        }
+        needed = {r["ego_pose_token"] for r in self.sample_data.values()}
+        self.poses = {
+            r["token"]: r for r in _load_table(table_dir, "ego_pose") if r["token"] in needed
+        }
+        key_of_sample = {
+            r["sample_token"]: t for t, r in self.sample_data.items() if r["is_key_frame"]
+        }
+
+        self.lidarseg: dict[str, str] | None = None
+        self.label_table: np.ndarray | None = None
+        lidarseg = _load_table(table_dir, "lidarseg", required=False)
+        if lidarseg is not None:
+            self.lidarseg = {r["sample_data_token"]: r["filename"] for r in lidarseg}
+            self.label_table = _mapping_table(_load_table(table_dir, "category"))
+
+        wanted = split_scene_names(split, version, table_dir)
+        by_name = {s["name"]: s for s in scenes}
+        missing = [n for n in wanted if n not in by_name]
+        if missing:
+            raise SourceError(
+                f"split {split!r}: {len(missing)} scenes not in {table_dir}/scene.json, e.g. "
+                f"{missing[:3]} (wrong version?)"
+            )
+        chosen = [by_name[n] for n in wanted] if wanted else scenes
+        self.items: list[tuple[str, str]] = []  # (lidar sample_data token, scene token)
+        for scene in chosen:
+            token = scene["first_sample_token"]
+            while token:
+                if token not in key_of_sample:
+                    raise SourceError(f"sample {token} has no {LIDAR_CHANNEL} key frame")
+                self.items.append((key_of_sample[token], scene["token"]))
+                token = samples[token]["next"]
+        if not self.items:
+            raise SourceError(f"nuScenes {version} split {split!r} has no samples")
+
+    @property
+    def has_lidarseg(self) -> bool:
+        """Whether the release carries lidarseg labels (lidarseg.json)."""
+        return self.lidarseg is not None
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _record(self, token: str) -> tuple[dict, dict, dict]:
+        sd = self.sample_data[token]
+        return sd, self.calibs[sd["calibrated_sensor_token"]], self.poses[sd["ego_pose_token"]]
+
+    def __getitem__(self, i: int) -> Frame:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        token, scene_token = self.items[i]
+        sd, calib, pose = self._record(token)
+        points = read_pcd_bin(self.dataroot / sd["filename"])
+        n_key = len(points)
+        if self.sweeps:
+            sweeps, prev = [], sd["prev"]
+            while prev and len(sweeps) < self.sweeps:
+                psd, pcalib, ppose = self._record(prev)
+                lag = 1e-6 * (sd["timestamp"] - psd["timestamp"])
+                sweeps.append(
+                    Sweep(read_pcd_bin(self.dataroot / psd["filename"]), lag, pcalib, ppose)
+                )
+                prev = psd["prev"]
+            points = merge_sweeps(points, sweeps, key_calib=calib, key_pose=pose)
+
+        labels = None
+        if self.lidarseg is not None:
+            if token not in self.lidarseg:
+                raise SourceError(f"key frame {token} has no lidarseg.json entry")
+            general = read_lidarseg(self.dataroot / self.lidarseg[token])
+            if len(general) != n_key:
+                raise SourceError(
+                    f"{self.lidarseg[token]} has {len(general)} labels for {n_key} points"
+                )
+            labels = np.zeros(len(points), np.uint8)
+            labels[:n_key] = self._map(general)
+
+        occupancy = None
+        if self.occupancy_root is not None:
+            path = self.occupancy_root / f"scene_{scene_token}" / "occupancy" / f"{token}.npy"
+            if not path.is_file():
+                raise SourceError(f"OpenOccupancy ground truth {path} is missing")
+            occupancy = openoccupancy_dense(np.load(path), self.occ_size)
+        return Frame(token, points, labels, occupancy)
+
+    def _map(self, general: np.ndarray) -> np.ndarray:
+        table = self.label_table
+        if general.size and general.max() >= len(table):
+            raise SourceError(
+                f"lidarseg label {int(general.max())} has no category (0..{len(table) - 1})"
+            )
+        return table[general]

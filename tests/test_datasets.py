@@ -1,0 +1,562 @@
+"""Dataset readers: nuScenes (helpers + a fake table dataroot), SemanticKITTI, Occ3D."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pointocc.data.nuscenes import (
+    GENERAL_TO_16,
+    NUSCENES_GENERAL_CLASSES,
+    OFFICIAL_GENERAL_TO_16,
+    NuScenesSource,
+    Sweep,
+    lidarseg_16_from_general,
+    merge_sweeps,
+    openoccupancy_dense,
+    panoptic_semantic,
+    transform_sweep,
+)
+from pointocc.data.occ3d import OCC3D_SIZE, lidar_grid_to_occ3d, read_occ3d
+from pointocc.data.semantickitti import (
+    LEARNING_MAP,
+    SEMANTICKITTI19_CLASSES,
+    SemanticKittiSource,
+    read_labels,
+    read_scan,
+)
+from pointocc.data.sources import SourceError, open_source
+from pointocc_runtime.config import get_config
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared(folder: str, pattern: str) -> Path:
+    files = sorted((DATA / folder).glob(pattern)) if (DATA / folder).is_dir() else []
+    if not files:
+        pytest.skip(f"../shared/data/{folder}/{pattern} is absent")
+    return files[0]
+
+
+# ------------------------------------------------------------------------------------------------
+# Reference geometry, written independently of the module (axis-angle + Rodrigues)
+
+
+def rodrigues(axis, angle: float) -> np.ndarray:
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
+
+
+def quat(axis, angle: float) -> list[float]:
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    return [math.cos(angle / 2), *(math.sin(angle / 2) * k)]
+
+
+def homogeneous(rot: np.ndarray, t) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rot, t
+    return m
+
+
+def matrix_from_record(rec: dict) -> np.ndarray:
+    """4x4 of a {translation, rotation [w, x, y, z]} record, via its axis-angle."""
+    w, *v = np.asarray(rec["rotation"], float) / np.linalg.norm(rec["rotation"])
+    s = np.linalg.norm(v)
+    angle = 2 * math.atan2(s, w)
+    rot = rodrigues(v, angle) if s > 1e-12 else np.eye(3)
+    return homogeneous(rot, rec["translation"])
+
+
+def apply(m: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    return (np.c_[xyz, np.ones(len(xyz))] @ m.T)[:, :3]
+
+
+# ------------------------------------------------------------------------------------------------
+# nuScenes helpers
+
+
+def test_lidarseg_mapping_by_name_matches_official_table():
+    general = np.arange(32, dtype=np.uint8)
+    by_name = lidarseg_16_from_general(general, list(NUSCENES_GENERAL_CLASSES))
+    assert by_name.dtype == np.uint8
+    assert by_name.tolist() == list(OFFICIAL_GENERAL_TO_16)
+    assert lidarseg_16_from_general(general).tolist() == list(OFFICIAL_GENERAL_TO_16)
+
+
+def test_lidarseg_mapping_follows_category_json_indices(tmp_path):
+    # Indices permuted: the mapping must follow the names, not the positions.
+    perm = np.random.default_rng(0).permutation(32)
+    records = [
+        {"token": f"c{i}", "name": n, "description": "", "index": int(perm[i])}
+        for i, n in enumerate(NUSCENES_GENERAL_CLASSES)
+    ]
+    path = tmp_path / "category.json"
+    path.write_text(json.dumps(records))
+    index = {r["name"]: r["index"] for r in records}
+    names = ["vehicle.car", "static.vegetation", "noise", "flat.driveable_surface"]
+    labels = np.array([index[n] for n in names], np.uint8)
+    assert lidarseg_16_from_general(labels, path).tolist() == [4, 16, 0, 11]
+    assert lidarseg_16_from_general(labels, records).tolist() == [4, 16, 0, 11]
+    with pytest.raises(ValueError, match="unknown nuScenes general classes"):
+        lidarseg_16_from_general(labels, ["vehicle.car", "vehicle.spaceship"])
+    with pytest.raises(ValueError, match="general class indices 0..1"):
+        lidarseg_16_from_general(np.array([5]), ["vehicle.car", "noise"])
+
+
+def test_lidarseg_tiny_real_labels():
+    label_file = shared("nuscenes_lidarseg_tiny", "*_lidarseg.bin")
+    points_file = shared("nuscenes_lidarseg_tiny", "*.pcd.bin")
+    general = np.fromfile(label_file, np.uint8)
+    points = np.fromfile(points_file, np.float32).reshape(-1, 5)
+    assert general.shape == (len(points),) == (40,)
+    mapped = lidarseg_16_from_general(general, list(NUSCENES_GENERAL_CLASSES))
+    # Hand-written expectations for the general classes present in this slice.
+    expected = {24: 11, 28: 15, 31: 0, 17: 4, 27: 14, 30: 16}
+    assert set(np.unique(general).tolist()) <= set(expected)
+    assert mapped.tolist() == [expected[g] for g in general.tolist()]
+    assert np.array_equal(mapped, lidarseg_16_from_general(general))
+
+
+def test_panoptic_semantic(tmp_path):
+    data = np.array([17 * 1000 + 3, 24 * 1000, 0, 30 * 1000 + 999], np.uint16)
+    np.savez(tmp_path / "p_panoptic.npz", data=data)
+    sem = panoptic_semantic(tmp_path / "p_panoptic.npz")
+    assert sem.dtype == np.uint8 and sem.tolist() == [17, 24, 0, 30]
+    assert panoptic_semantic({"data": data}).tolist() == [17, 24, 0, 30]
+    assert lidarseg_16_from_general(sem).tolist() == [4, 11, 0, 16]
+    np.savez(tmp_path / "bad.npz", other=data)
+    with pytest.raises(ValueError, match="key 'data'"):
+        panoptic_semantic(tmp_path / "bad.npz")
+
+
+def test_openoccupancy_dense_majority_noise_and_axes():
+    rows = np.array(
+        [
+            [3, 2, 1, 4],  # z, y, x, cls: voxel x=1, y=2, z=3
+            [3, 2, 1, 4],
+            [3, 2, 1, 9],  # 4 wins 2:1
+            [0, 0, 5, 7],
+            [0, 0, 5, 2],  # tie 1:1 -> smallest class 2
+            [1, 6, 0, 0],  # noise -> 255
+            [2, 0, 0, 11],
+            [2, 0, 0, 0],  # tie between noise and 11 -> class 0 (smallest) -> 255
+        ]
+    )
+    occ = openoccupancy_dense(rows, size=(8, 7, 4))
+    assert occ.shape == (8, 7, 4) and occ.dtype == np.uint8
+    assert occ[1, 2, 3] == 4
+    assert occ[5, 0, 0] == 2
+    assert occ[0, 6, 1] == 255
+    assert occ[0, 0, 2] == 255
+    assert np.count_nonzero(occ) == 4
+    assert openoccupancy_dense(np.zeros((0, 4), int), (2, 2, 2)).sum() == 0
+    with pytest.raises(ValueError, match="x indices must be in 0..7"):
+        openoccupancy_dense(np.array([[0, 0, 8, 1]]), size=(8, 7, 4))
+    with pytest.raises(ValueError, match=r"\[N, 4\]"):
+        openoccupancy_dense(np.zeros((3, 3), int))
+
+
+def test_openoccupancy_default_size():
+    occ = openoccupancy_dense(np.array([[39, 511, 0, 16]]))
+    assert occ.shape == (512, 512, 40) and occ[0, 511, 39] == 16
+
+
+def test_transform_sweep_matches_matrix_product_on_real_poses():
+    key_meta = json.loads(shared("nuscenes_seq", "frame00_meta.json").read_text())
+    sweep_meta = json.loads(shared("nuscenes_seq", "frame01_meta.json").read_text())
+    points_file = shared("nuscenes_seq", "frame01_points.bin")
+    points = np.fromfile(points_file, np.float32).reshape(-1, 4)[::50]
+    kc, kp = key_meta["lidar_calibrated_sensor"], key_meta["ego_pose"]
+    sc, sp = sweep_meta["lidar_calibrated_sensor"], sweep_meta["ego_pose"]
+    m = (
+        np.linalg.inv(matrix_from_record(kc))
+        @ np.linalg.inv(matrix_from_record(kp))
+        @ matrix_from_record(sp)
+        @ matrix_from_record(sc)
+    )
+    out = transform_sweep(points, sc, sp, kp, kc)
+    assert out.dtype == np.float32 and out.shape == points.shape
+    np.testing.assert_allclose(out[:, :3], apply(m, points[:, :3]), atol=2e-3)
+    np.testing.assert_array_equal(out[:, 3], points[:, 3])
+    # The ego moved about 5 m between the two key frames: the points moved by as much.
+    shift = np.linalg.norm(out[:, :2] - points[:, :2], axis=1).mean()
+    assert 3.0 < shift < 8.0
+
+
+def test_merge_sweeps_drops_close_sweep_points_and_adds_lags():
+    key_calib = {"translation": [1.0, 0.0, 1.8], "rotation": quat([0, 0, 1], -math.pi / 2)}
+    key_pose = {"translation": [100.0, 50.0, 0.0], "rotation": quat([0, 0, 1], 0.3)}
+    sweep_pose = {"translation": [99.0, 49.5, 0.1], "rotation": quat([0.1, 0, 1], 0.25)}
+    key = np.array([[0.2, 0.1, 0.0, 5.0, 3.0], [10.0, 0.0, 1.0, 7.0, 4.0]], np.float32)
+    sweep_pts = np.array(
+        [[0.5, -0.9, 3.0, 1.0, 9.0], [0.5, 1.2, 0.0, 2.0, 9.0], [-20.0, 3.0, -1.0, 3.0, 9.0]],
+        np.float32,
+    )
+    merged = merge_sweeps(
+        key, [Sweep(sweep_pts, 0.05, key_calib, sweep_pose)], key_calib=key_calib, key_pose=key_pose
+    )
+    assert merged.shape == (4, 5) and merged.dtype == np.float32
+    np.testing.assert_array_equal(merged[:2, :4], key[:, :4])  # key points all kept
+    np.testing.assert_array_equal(merged[:, 4], np.float32([0, 0, 0.05, 0.05]))
+    np.testing.assert_array_equal(merged[2:, 3], [2.0, 3.0])  # the close point was dropped
+    m = (
+        np.linalg.inv(matrix_from_record(key_calib))
+        @ np.linalg.inv(matrix_from_record(key_pose))
+        @ matrix_from_record(sweep_pose)
+        @ matrix_from_record(key_calib)
+    )
+    np.testing.assert_allclose(merged[2:, :3], apply(m, sweep_pts[1:, :3]), atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------------
+# A fake nuScenes dataroot: 1 scene, 2 samples, each a key frame with 2 sweeps before it
+
+
+LIDAR_CALIB = {
+    "token": "cs_lidar",
+    "sensor_token": "sensor_lidar",
+    "translation": [0.94, 0.0, 1.84],
+    "rotation": quat([0.01, 0.02, 1.0], -math.pi / 2),
+    "camera_intrinsic": [],
+}
+CATEGORY_NAMES = ["vehicle.car", "static.vegetation", "noise", "flat.driveable_surface"]
+CATEGORY_16 = [4, 16, 0, 11]
+
+
+def make_dataroot(root: Path, with_lidarseg: bool = True) -> dict:
+    """Write the tables and files; return what the test needs to compute the expectations."""
+    rng = np.random.default_rng(7)
+    tables = root / "v1.0-mini"
+    tables.mkdir(parents=True)
+    # LIDAR_TOP chain in time: sw0, sw1, k0 (sample s0), sw2, sw3, k1 (sample s1).
+    chain = ["sw0", "sw1", "k0", "sw2", "sw3", "k1"]
+    stamps = {t: 1_532_402_927_000_000 + 50_000 * i for i, t in enumerate(chain)}
+    sample_of = {"sw0": "s0", "sw1": "s0", "k0": "s0", "sw2": "s1", "sw3": "s1", "k1": "s1"}
+    poses, points, sample_data = {}, {}, []
+    for i, tok in enumerate(chain):
+        poses[tok] = {
+            "token": f"ep_{tok}",
+            "timestamp": stamps[tok],
+            "translation": [600.0 + 0.7 * i, 1600.0 - 0.2 * i, 0.01 * i],
+            "rotation": quat([0.02 * i, 0.01, 1.0], 0.4 + 0.03 * i),
+        }
+        n = 30 + i
+        pts = np.c_[
+            rng.uniform(-30, 30, (n, 3)), rng.integers(0, 255, n), rng.integers(0, 32, n)
+        ].astype(np.float32)
+        pts[0, :3] = [0.3, -0.6, -1.5]  # close to the sensor
+        pts[1, :3] = [0.3, 1.5, -1.5]  # not close
+        points[tok] = pts
+        key = tok.startswith("k")
+        folder = "samples" if key else "sweeps"
+        filename = f"{folder}/LIDAR_TOP/n015__LIDAR_TOP__{stamps[tok]}.pcd.bin"
+        (root / filename).parent.mkdir(parents=True, exist_ok=True)
+        pts.tofile(root / filename)
+        sample_data.append(
+            {
+                "token": tok,
+                "sample_token": sample_of[tok],
+                "ego_pose_token": f"ep_{tok}",
+                "calibrated_sensor_token": "cs_lidar",
+                "timestamp": stamps[tok],
+                "fileformat": "pcd",
+                "is_key_frame": key,
+                "height": 0,
+                "width": 0,
+                "filename": filename,
+                "prev": chain[i - 1] if i else "",
+                "next": chain[i + 1] if i + 1 < len(chain) else "",
+            }
+        )
+    # A camera key frame of each sample, which the LiDAR source must skip.
+    for s in ("s0", "s1"):
+        sample_data.append(
+            {
+                "token": f"cam_{s}",
+                "sample_token": s,
+                "ego_pose_token": "ep_k0",
+                "calibrated_sensor_token": "cs_cam",
+                "timestamp": stamps["k0"],
+                "fileformat": "jpg",
+                "is_key_frame": True,
+                "height": 900,
+                "width": 1600,
+                "filename": f"samples/CAM_FRONT/{s}.jpg",
+                "prev": "",
+                "next": "",
+            }
+        )
+    scene_token = "scene_tok_0"
+    write = {
+        "scene": [
+            {
+                "token": scene_token,
+                "log_token": "log0",
+                "nbr_samples": 2,
+                "first_sample_token": "s0",
+                "last_sample_token": "s1",
+                "name": "scene-0061",
+                "description": "fake",
+            }
+        ],
+        "sample": [
+            {
+                "token": "s0",
+                "timestamp": stamps["k0"],
+                "prev": "",
+                "next": "s1",
+                "scene_token": scene_token,
+            },
+            {
+                "token": "s1",
+                "timestamp": stamps["k1"],
+                "prev": "s0",
+                "next": "",
+                "scene_token": scene_token,
+            },
+        ],
+        "sample_data": sample_data,
+        "ego_pose": list(poses.values()),
+        "calibrated_sensor": [
+            LIDAR_CALIB,
+            {
+                "token": "cs_cam",
+                "sensor_token": "sensor_cam",
+                "translation": [1.7, 0.0, 1.5],
+                "rotation": [0.5, -0.5, 0.5, -0.5],
+                "camera_intrinsic": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+            },
+        ],
+        "sensor": [
+            {"token": "sensor_lidar", "channel": "LIDAR_TOP", "modality": "lidar"},
+            {"token": "sensor_cam", "channel": "CAM_FRONT", "modality": "camera"},
+        ],
+        # lidarseg indices deliberately not in name order
+        "category": [
+            {"token": f"cat{i}", "name": n, "description": "", "index": idx}
+            for i, (n, idx) in enumerate(zip(CATEGORY_NAMES, [3, 0, 2, 1]))
+        ],
+        "log": [{"token": "log0", "logfile": "n015", "vehicle": "n015", "location": "x"}],
+    }
+    labels = {}
+    if with_lidarseg:
+        lidarseg = []
+        for tok in ("k0", "k1"):
+            general = rng.integers(0, 4, len(points[tok])).astype(np.uint8)
+            filename = f"lidarseg/v1.0-mini/{tok}_lidarseg.bin"
+            (root / filename).parent.mkdir(parents=True, exist_ok=True)
+            general.tofile(root / filename)
+            lidarseg.append({"token": tok, "sample_data_token": tok, "filename": filename})
+            index_to_16 = {3: 4, 0: 16, 2: 0, 1: 11}  # from the category records above
+            labels[tok] = np.array([index_to_16[g] for g in general.tolist()], np.uint8)
+        write["lidarseg"] = lidarseg
+    for name, records in write.items():
+        (tables / f"{name}.json").write_text(json.dumps(records))
+    return dict(points=points, poses=poses, stamps=stamps, labels=labels, scene_token=scene_token)
+
+
+def expected_merge(fake: dict, key: str, sweeps: list[str]) -> np.ndarray:
+    kp = matrix_from_record(fake["poses"][key])
+    calib = matrix_from_record(LIDAR_CALIB)
+    rows = [np.c_[fake["points"][key][:, :4], np.zeros(len(fake["points"][key]))]]
+    for tok in sweeps:
+        pts = fake["points"][tok]
+        pts = pts[~((np.abs(pts[:, 0]) < 1) & (np.abs(pts[:, 1]) < 1))]
+        m = (
+            np.linalg.inv(calib)
+            @ np.linalg.inv(kp)
+            @ matrix_from_record(fake["poses"][tok])
+            @ calib
+        )
+        lag = (fake["stamps"][key] - fake["stamps"][tok]) / 1e6
+        rows.append(np.c_[apply(m, pts[:, :3]), pts[:, 3], np.full(len(pts), lag)])
+    return np.concatenate(rows)
+
+
+def test_nuscenes_source_key_frames_only(tmp_path):
+    fake = make_dataroot(tmp_path)
+    src = NuScenesSource(tmp_path, "v1.0-mini", split=None, sweeps=0)
+    assert len(src) == 2 and src.has_lidarseg
+    for i, tok in enumerate(("k0", "k1")):
+        frame = src[i]
+        assert frame.name == tok and frame.occupancy is None
+        np.testing.assert_array_equal(frame.points, fake["points"][tok])  # ring column kept
+        np.testing.assert_array_equal(frame.point_labels, fake["labels"][tok])
+        assert frame.point_labels.dtype == np.uint8
+
+
+def test_nuscenes_source_merges_sweeps_exactly(tmp_path):
+    fake = make_dataroot(tmp_path)
+    src = NuScenesSource(tmp_path, "v1.0-mini", split=["scene-0061"], sweeps=2)
+    frame = src[1]
+    expected = expected_merge(fake, "k1", ["sw3", "sw2"])
+    assert frame.points.shape == expected.shape and frame.points.dtype == np.float32
+    np.testing.assert_allclose(frame.points[:, :3], expected[:, :3], atol=1e-4)
+    np.testing.assert_array_equal(frame.points[:, 3], expected[:, 3].astype(np.float32))
+    np.testing.assert_array_equal(frame.points[:, 4], expected[:, 4].astype(np.float32))
+    assert set(frame.points[:, 4].tolist()) == set(np.float32([0.0, 0.05, 0.1]).tolist())
+    n_key = len(fake["points"]["k1"])
+    np.testing.assert_array_equal(frame.point_labels[:n_key], fake["labels"]["k1"])
+    assert not frame.point_labels[n_key:].any()  # sweep points are unlabelled (ignore)
+
+    ten = NuScenesSource(tmp_path, "v1.0-mini", split=None, sweeps=10)
+    # k0 has only 2 earlier sweeps; k1 reaches back across k0 to the start of the chain.
+    assert len(ten[0].points) == len(expected_merge(fake, "k0", ["sw1", "sw0"]))
+    full = expected_merge(fake, "k1", ["sw3", "sw2", "k0", "sw1", "sw0"])
+    np.testing.assert_allclose(ten[1].points, full, atol=1e-4)
+
+
+def test_nuscenes_source_occupancy_and_errors(tmp_path):
+    fake = make_dataroot(tmp_path / "nus", with_lidarseg=False)
+    occ_root = tmp_path / "occ"
+    folder = occ_root / f"scene_{fake['scene_token']}" / "occupancy"
+    folder.mkdir(parents=True)
+    np.save(folder / "k0.npy", np.array([[1, 2, 3, 5], [0, 0, 0, 0]]))
+    src = NuScenesSource(
+        tmp_path / "nus", "v1.0-mini", None, occupancy_root=occ_root, occ_size=(4, 4, 2)
+    )
+    assert not src.has_lidarseg
+    frame = src[0]
+    assert frame.point_labels is None
+    assert frame.occupancy.shape == (4, 4, 2)
+    assert frame.occupancy[3, 2, 1] == 5 and frame.occupancy[0, 0, 0] == 255
+    with pytest.raises(SourceError, match="OpenOccupancy ground truth .* is missing"):
+        src[1]
+    with pytest.raises(SourceError, match="scenes not in"):
+        NuScenesSource(tmp_path / "nus", "v1.0-mini", "train")  # mini_train: 8 scenes, 1 here
+    with pytest.raises(SourceError, match="not found"):
+        NuScenesSource(tmp_path / "nus", "v1.0-trainval", None)
+
+
+def test_open_source_nuscenes(tmp_path):
+    make_dataroot(tmp_path)
+    (tmp_path / "v1.0-mini" / "splits.json").write_text(
+        json.dumps({"train": ["scene-0061"], "val": ["scene-0061"]})
+    )
+    src = open_source(f"nuscenes:{tmp_path}:v1.0-mini", get_config("nano-seg"), "val")
+    assert isinstance(src, NuScenesSource) and src.sweeps == 0 and len(src) == 2
+    with pytest.raises(SourceError, match="OCCROOT"):
+        open_source(f"nuscenes:{tmp_path}:v1.0-mini", get_config("nano-occ"), "train")
+    with pytest.raises(SourceError, match="OpenOccupancy labels are"):
+        open_source(f"nuscenes:{tmp_path}:v1.0-mini:{tmp_path}", get_config("nano-occ"), "train")
+    occ = open_source(f"nuscenes:{tmp_path}:v1.0-mini:{tmp_path}", get_config("occ"), "train")
+    assert occ.sweeps == 10 and occ.occupancy_root == tmp_path
+    with pytest.raises(SourceError, match="needs a path"):
+        open_source("nuscenes:", get_config("nano-seg"))
+
+
+# ------------------------------------------------------------------------------------------------
+# SemanticKITTI
+
+
+def test_learning_map_tables():
+    assert len(LEARNING_MAP) == 34 and len(SEMANTICKITTI19_CLASSES) == 19
+    assert set(LEARNING_MAP.values()) == set(range(20))
+    assert LEARNING_MAP[40] == SEMANTICKITTI19_CLASSES.index("road") + 1
+    assert LEARNING_MAP[252] == LEARNING_MAP[10] == 1  # moving-car -> car
+
+
+def test_semantickitti_real_scan():
+    scan = shared("semantickitti", "000000.bin")
+    shared("semantickitti", "000000.label")
+    points = read_scan(scan)
+    assert points.shape == (123389, 4) and points.dtype == np.float32
+    assert 0 <= points[:, 3].min() and points[:, 3].max() <= 1
+    semantic, instance = read_labels(scan.with_suffix(".label"))
+    assert semantic.dtype == instance.dtype == np.uint16 and semantic.shape == (len(points),)
+    assert set(np.unique(semantic).tolist()) <= set(LEARNING_MAP)
+    src = SemanticKittiSource(scan.parent)
+    frame = src[0]
+    assert frame.name == "000000" and frame.points.shape == (123389, 4)
+    labels = frame.point_labels
+    assert labels.dtype == np.uint8 and labels.max() <= 19
+    freq = np.bincount(labels, minlength=20) / len(labels)
+    for name in ("road", "vegetation", "building", "car", "terrain"):
+        assert freq[SEMANTICKITTI19_CLASSES.index(name) + 1] > 0.01, name
+    assert freq[0] < 0.2
+    via_cli = open_source(f"semantickitti:{scan.parent}", get_config("nano-seg"))
+    assert len(via_cli) == 1
+    with pytest.raises(SourceError, match="segmentation config"):
+        open_source(f"semantickitti:{scan.parent}", get_config("nano-occ"))
+
+
+def test_semantickitti_sequence_tree(tmp_path):
+    folder = tmp_path / "sequences" / "08"
+    (folder / "velodyne").mkdir(parents=True)
+    (folder / "labels").mkdir()
+    np.arange(12, dtype=np.float32).tofile(folder / "velodyne" / "000000.bin")
+    raw = np.array([40 | (3 << 16), 252, 52], np.uint32)
+    raw.tofile(folder / "labels" / "000000.label")
+    src = open_source(f"semantickitti:{tmp_path}", get_config("nano-seg"), "val")
+    frame = src[0]
+    assert frame.name == "08/000000" and frame.point_labels.tolist() == [9, 1, 0]
+    assert read_labels(folder / "labels" / "000000.label")[1].tolist() == [3, 0, 0]
+    with pytest.raises(SourceError, match="velodyne not found"):
+        SemanticKittiSource(tmp_path, ["00"])
+
+
+# ------------------------------------------------------------------------------------------------
+# Occ3D
+
+
+def test_occ3d_real_labels():
+    grid = read_occ3d(shared("occ3d", "labels.npz"))
+    assert set(grid) == {"semantics", "mask_lidar", "mask_camera"}
+    for value in grid.values():
+        assert value.shape == OCC3D_SIZE == (200, 200, 16) and value.dtype == np.uint8
+    sem = grid["semantics"]
+    assert sem.max() <= 17 and (sem == 17).mean() > 0.5  # mostly free
+    assert set(np.unique(grid["mask_lidar"]).tolist()) <= {0, 1}
+    assert set(np.unique(grid["mask_camera"]).tolist()) <= {0, 1}
+    assert 0 < grid["mask_camera"].mean() < 1
+    assert (sem[grid["mask_camera"] == 1] != 17).any()
+
+
+def test_lidar_grid_to_occ3d():
+    rng = np.random.default_rng(1)
+    pred = rng.integers(0, 17, (200, 200, 16)).astype(np.uint8)
+    same = lidar_grid_to_occ3d(pred, [-40, -40, -1, 40, 40, 5.4], np.eye(4))
+    np.testing.assert_array_equal(same, np.where(pred == 0, 17, pred))
+    # LiDAR 2 m above the ego origin, same axes: the Occ3D voxel at ego z is LiDAR z - 2.
+    calib = {"translation": [0.0, 0.0, 2.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
+    pred2 = np.zeros((200, 200, 16), np.uint8)
+    pred2[:, :, 0] = 5  # LiDAR z in [-3, -2.6) -> ego z in [-1, -0.6): Occ3D z index 0
+    out = lidar_grid_to_occ3d(pred2, [-40, -40, -3, 40, 40, 3.4], calib)
+    assert (out[:, :, 0] == 5).all() and (out[:, :, 1:] == 17).all()
+    # Occ3D voxels above the LiDAR grid's top are reported as outside.
+    out = lidar_grid_to_occ3d(pred2, [-40, -40, -3, 40, 40, 0.2], calib)
+    assert (out[:, :, -1] == 255).all()
+    # A quarter turn about z: LiDAR +x is ego +y.
+    turn = {"translation": [0.0, 0.0, 0.0], "rotation": quat([0, 0, 1], math.pi / 2)}
+    pred3 = np.zeros((200, 200, 16), np.uint8)
+    pred3[150, 100, :] = 3  # LiDAR x in [20, 20.4), y in [0, 0.4)
+    out = lidar_grid_to_occ3d(pred3, [-40, -40, -1, 40, 40, 5.4], turn)
+    assert (out[99, 150, :] == 3).all()  # ego x in [-0.4, 0), y in [20, 20.4)
+    assert (out == 3).sum() == 16
+    with pytest.raises(ValueError, match=r"\[X, Y, Z\]"):
+        lidar_grid_to_occ3d(pred[0], [-40, -40, -1, 40, 40, 5.4], np.eye(4))
+
+
+def test_general_to_16_covers_every_general_class():
+    assert set(GENERAL_TO_16) == set(NUSCENES_GENERAL_CLASSES)
+
+
+def test_official_split_needs_devkit_or_splits_json(tmp_path):
+    from pointocc.data.nuscenes import split_scene_names
+
+    assert split_scene_names("val", "v1.0-mini", tmp_path) == ["scene-0103", "scene-0916"]
+    assert split_scene_names(None, "v1.0-trainval", tmp_path) == []
+    try:
+        import nuscenes.utils.splits  # noqa: F401
+    except ImportError:
+        with pytest.raises(SourceError, match=r"pointocc\[nuscenes\]"):
+            split_scene_names("train", "v1.0-trainval", tmp_path)
+    else:
+        assert len(split_scene_names("val", "v1.0-trainval", tmp_path)) == 150
+    (tmp_path / "splits.json").write_text(json.dumps({"train": ["scene-0001"]}))
+    assert split_scene_names("train", "v1.0-trainval", tmp_path) == ["scene-0001"]
