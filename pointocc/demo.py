@@ -18,12 +18,15 @@ import numpy as np
 from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.synthetic import toy_sweep
 
-#: Points of the generated demo sweep (about one nuScenes key frame).
-DEMO_POINTS = 30_000
+from .data.synthetic import make_scene
 
 
 def demo_points(seed: int, num_points: int | None) -> np.ndarray:
-    return toy_sweep(num_points or DEMO_POINTS, seed=seed)
+    """A procedural street seen by the simulated 32-beam LiDAR (about 31k points), or a toy
+    sweep of exactly `num_points` points when a count is asked for."""
+    if num_points:
+        return toy_sweep(num_points, seed=seed)
+    return make_scene(seed, occ_size=(8, 8, 8)).points  # the occupancy ground truth is not used
 
 
 def run_demo(
@@ -57,7 +60,7 @@ def run_demo(
         log(f"== export {config.name} -> {model_dir}")
         export_model(model, model_dir, weights=weights, log=log)
         points = demo_points(seed, num_points)
-        log(f"\n== parity on a generated {len(points):,}-point sweep")
+        log(f"\n== parity on a generated {len(points):,}-point street scene")
         parity_doc = parity(model, model_dir, points, repeats=repeats, log=log)
         log(format_parity(parity_doc))
         log(f"\n== timings ({runs} runs, onnxruntime and PyTorch eager alternating)")
