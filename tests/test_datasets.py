@@ -479,10 +479,20 @@ def test_semantickitti_real_scan():
     for name in ("road", "vegetation", "building", "car", "terrain"):
         assert freq[SEMANTICKITTI19_CLASSES.index(name) + 1] > 0.01, name
     assert freq[0] < 0.2
-    via_cli = open_source(f"semantickitti:{scan.parent}", get_config("nano-seg"))
+    via_cli = open_source(f"semantickitti:{scan.parent}", kitti_config())
     assert len(via_cli) == 1
+    with pytest.raises(SourceError, match="num_classes = 20"):
+        open_source(f"semantickitti:{scan.parent}", get_config("nano-seg"))
     with pytest.raises(SourceError, match="segmentation config"):
         open_source(f"semantickitti:{scan.parent}", get_config("nano-occ"))
+
+
+def kitti_config():
+    """nano-seg with SemanticKITTI's class set (unlabeled + 19)."""
+    names = ("unlabeled",) + tuple(SEMANTICKITTI19_CLASSES)
+    return get_config("nano-seg").replace(
+        num_classes=20, class_names=names, class_colours=((0, 0, 0),) * 20
+    )
 
 
 def test_semantickitti_sequence_tree(tmp_path):
@@ -492,7 +502,7 @@ def test_semantickitti_sequence_tree(tmp_path):
     np.arange(12, dtype=np.float32).tofile(folder / "velodyne" / "000000.bin")
     raw = np.array([40 | (3 << 16), 252, 52], np.uint32)
     raw.tofile(folder / "labels" / "000000.label")
-    src = open_source(f"semantickitti:{tmp_path}", get_config("nano-seg"), "val")
+    src = open_source(f"semantickitti:{tmp_path}", kitti_config(), "val")
     frame = src[0]
     assert frame.name == "08/000000" and frame.point_labels.tolist() == [9, 1, 0]
     assert read_labels(folder / "labels" / "000000.label")[1].tolist() == [3, 0, 0]

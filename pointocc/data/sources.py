@@ -178,6 +178,12 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
                 "SemanticKITTI carries per-point labels only: use a segmentation config, not "
                 f"{config.name!r}"
             )
+        if config.num_classes != 20:
+            raise SourceError(
+                "SemanticKITTI labels are 19 classes + unlabeled: it needs a config with "
+                f"num_classes = 20 and those class names; {config.name!r} has "
+                f"{config.num_classes} (nuScenes-16). No such preset ships yet."
+            )
         path, _, seqs = rest.partition(":")
         if seqs:
             sequences = [s for s in seqs.split(",") if s]
