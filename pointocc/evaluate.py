@@ -14,10 +14,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from pointocc_runtime.config import NUSCENES16_CLASSES
 from pointocc_runtime.pipeline import labels_from_logits
 from pointocc_runtime.preprocess import prepare_points
 
-from .metrics import ConfusionMatrix, lidarseg_metrics, openoccupancy_metrics
+from .metrics import ConfusionMatrix, lidarseg_metrics, openoccupancy_metrics, point_metrics
 from .model import PointOcc, occupancy_labels
 
 
@@ -53,7 +54,11 @@ def evaluate(
             cm.update(pred, frame.occupancy, mask=frame.occupancy != 255)
         log(f"  eval {i + 1}/{len(source)}")
     model.train(was_training)
-    return lidarseg_metrics(cm) if config.task == "seg" else openoccupancy_metrics(cm)
+    if config.task == "occ":
+        return openoccupancy_metrics(cm)
+    if tuple(config.class_names) == NUSCENES16_CLASSES:
+        return lidarseg_metrics(cm)
+    return point_metrics(cm, config.class_names)
 
 
 def eval_document(result: dict[str, Any], task: str) -> dict[str, Any]:

@@ -37,31 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from pointocc_runtime.config import NUSCENES16_CLASSES
-
-#: SemanticKITTI learning-map classes (0 = unlabeled = empty in SSC, then the 19 scored classes).
-SEMANTICKITTI_CLASSES = (
-    "unlabeled",
-    "car",
-    "bicycle",
-    "motorcycle",
-    "truck",
-    "other-vehicle",
-    "person",
-    "bicyclist",
-    "motorcyclist",
-    "road",
-    "parking",
-    "sidewalk",
-    "other-ground",
-    "building",
-    "fence",
-    "vegetation",
-    "trunk",
-    "terrain",
-    "pole",
-    "traffic-sign",
-)
+from pointocc_runtime.config import NUSCENES16_CLASSES, SEMANTICKITTI_CLASSES
 
 #: Occ3D-nuScenes labels: 0 = others, 1..16 = the nuScenes-lidarseg classes, 17 = free.
 OCC3D_CLASSES = ("others", *NUSCENES16_CLASSES[1:], "free")
@@ -275,6 +251,15 @@ def lidarseg_metrics(cm: ConfusionMatrix | np.ndarray) -> dict[str, Any]:
     matrix = _as_matrix(cm, 17, "lidarseg_metrics").copy()
     matrix[0, :] = 0
     return _summary("nuscenes_lidarseg", matrix, NUSCENES16_CLASSES, range(1, 17))
+
+
+def point_metrics(cm: ConfusionMatrix | np.ndarray, class_names: Sequence[str]) -> dict[str, Any]:
+    """Per-point segmentation for any class set with 0 = ignored (e.g. SemanticKITTI's 19
+    classes): the rules of `lidarseg_metrics`, over classes 1..C-1."""
+    size = len(class_names)
+    matrix = _as_matrix(cm, size, "point_metrics").copy()
+    matrix[0, :] = 0
+    return _summary("point_segmentation", matrix, tuple(class_names), range(1, size))
 
 
 def occ3d_metrics(cm: ConfusionMatrix | np.ndarray) -> dict[str, Any]:

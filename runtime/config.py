@@ -61,6 +61,21 @@ NUSCENES16_COLOURS = (
     (0, 175, 0),
 )
 
+#: SemanticKITTI's learning-map classes: 0 = unlabeled (ignored), then the 19 scored classes.
+SEMANTICKITTI_CLASSES = (
+    "unlabeled", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
+    "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence",
+    "vegetation", "trunk", "terrain", "pole", "traffic-sign",
+)  # fmt: skip
+
+#: RGB colours of SemanticKITTI's classes as in its official colour map (0 = black).
+SEMANTICKITTI_COLOURS = (
+    (0, 0, 0), (100, 150, 245), (100, 230, 245), (30, 60, 150), (80, 30, 180), (100, 80, 250),
+    (255, 30, 30), (255, 40, 200), (150, 30, 90), (255, 0, 255), (255, 150, 255), (75, 0, 75),
+    (175, 0, 75), (255, 200, 0), (255, 120, 50), (0, 175, 0), (135, 60, 0), (150, 240, 80),
+    (255, 240, 150), (255, 0, 0),
+)  # fmt: skip
+
 PLANES = ("hw", "wd", "dh")
 #: For each plane: (kept axis 0, kept axis 1, pooled axis), axes numbered (rho, phi, z) = (0, 1, 2).
 PLANE_AXES = {"hw": (0, 1, 2), "wd": (1, 2, 0), "dh": (2, 0, 1)}
@@ -318,6 +333,12 @@ PRESETS: dict[str, PointOccConfig] = {
     # window padding (no size is a multiple of 7) and shift masks (sizes above the window), FPN.
     "nano-occ": _nano("nano-occ", "occ", (64, 48, 8), groups=4, zero_floor=(False, True, True)),
     "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8, zero_floor=(False, False, False)),
+    # nano-seg with SemanticKITTI's class set (train with semantickitti:PATH).
+    "nano-seg-kitti": _nano(
+        "nano-seg-kitti", "seg", (64, 44, 16), groups=8, zero_floor=(False, False, False)
+    ).replace(
+        num_classes=20, class_names=SEMANTICKITTI_CLASSES, class_colours=SEMANTICKITTI_COLOURS
+    ),
 }
 
 

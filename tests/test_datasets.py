@@ -489,10 +489,9 @@ def test_semantickitti_real_scan():
 
 def kitti_config():
     """nano-seg with SemanticKITTI's class set (unlabeled + 19)."""
-    names = ("unlabeled",) + tuple(SEMANTICKITTI19_CLASSES)
-    return get_config("nano-seg").replace(
-        num_classes=20, class_names=names, class_colours=((0, 0, 0),) * 20
-    )
+    config = get_config("nano-seg-kitti")
+    assert config.class_names[1:] == SEMANTICKITTI19_CLASSES and config.num_classes == 20
+    return config
 
 
 def test_semantickitti_sequence_tree(tmp_path):

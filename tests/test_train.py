@@ -139,6 +139,23 @@ def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, cap
     assert all(v is None or 0 <= v <= 1 for v in doc["iou"].values())
 
 
+def test_training_on_semantickitti_uses_its_own_class_set(tmp_path, capsys):
+    from conftest import DATA
+
+    if not (DATA / "semantickitti").is_dir():
+        pytest.skip("../shared/data/semantickitti is absent")
+    source = f"semantickitti:{DATA / 'semantickitti'}"
+    out = tmp_path / "kitti"
+    rc = main(["train", "--config", "nano-seg-kitti", "--data", source, "--val", source,
+               "--out", str(out), "--iters", "2", "--warmup", "1"])  # fmt: skip
+    assert rc == 0
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(out / "last.pt"), "--data", source, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc["iou"]) == list(get_config("nano-seg-kitti").class_names[1:])
+    assert doc["iou"]["road"] is not None  # present in the scan
+
+
 def test_folder_source_reads_the_nuscenes_seq_layout():
     from conftest import DATA
 

@@ -16,30 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pointocc_runtime.config import SEMANTICKITTI_CLASSES
+
 from .sources import Frame, SourceError
 
 #: The 19 SemanticKITTI evaluation classes (ids 1..19; 0 = ignored).
-SEMANTICKITTI19_CLASSES: tuple[str, ...] = (
-    "car",
-    "bicycle",
-    "motorcycle",
-    "truck",
-    "other-vehicle",
-    "person",
-    "bicyclist",
-    "motorcyclist",
-    "road",
-    "parking",
-    "sidewalk",
-    "other-ground",
-    "building",
-    "fence",
-    "vegetation",
-    "trunk",
-    "terrain",
-    "pole",
-    "traffic-sign",
-)
+SEMANTICKITTI19_CLASSES: tuple[str, ...] = SEMANTICKITTI_CLASSES[1:]
 
 #: Raw semantic id -> training id (0..19); moving classes fold into their static class.
 LEARNING_MAP: dict[int, int] = {

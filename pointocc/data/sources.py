@@ -182,7 +182,7 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
             raise SourceError(
                 "SemanticKITTI labels are 19 classes + unlabeled: it needs a config with "
                 f"num_classes = 20 and those class names; {config.name!r} has "
-                f"{config.num_classes} (nuScenes-16). No such preset ships yet."
+                f"{config.num_classes} (nuScenes-16); use nano-seg-kitti"
             )
         path, _, seqs = rest.partition(":")
         if seqs:
