@@ -138,6 +138,18 @@ def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, cap
     assert 0 <= doc["geometry_iou"] <= 1
     assert all(v is None or 0 <= v <= 1 for v in doc["iou"].values())
 
+    # the trained checkpoint exports, and the ONNX pipeline gives PyTorch's labels
+    from pointocc.evaluate import predict
+    from pointocc_runtime.pipeline import Pipeline
+
+    capsys.readouterr()
+    rc = main(["export", "--config", "nano-occ", "--checkpoint", str(out / "last.pt"),
+               "--out", str(tmp_path / "onnx")])  # fmt: skip
+    assert rc == 0
+    points = open_source("synthetic:1", model.config, "val")[0].points
+    onnx_labels = Pipeline.from_dir(tmp_path / "onnx").occupancy(points)
+    assert (onnx_labels == predict(model.eval(), points)).mean() >= 0.9999
+
 
 def test_training_on_semantickitti_uses_its_own_class_set(tmp_path, capsys):
     from conftest import DATA
