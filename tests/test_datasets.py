@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_file as shared
 
 from pointocc.data.nuscenes import (
     GENERAL_TO_16,
@@ -31,16 +32,6 @@ from pointocc.data.semantickitti import (
 )
 from pointocc.data.sources import SourceError, open_source
 from pointocc_runtime.config import get_config
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def shared(folder: str, pattern: str) -> Path:
-    files = sorted((DATA / folder).glob(pattern)) if (DATA / folder).is_dir() else []
-    if not files:
-        pytest.skip(f"../shared/data/{folder}/{pattern} is absent")
-    return files[0]
-
 
 # ------------------------------------------------------------------------------------------------
 # Reference geometry, written independently of the module (axis-angle + Rodrigues)

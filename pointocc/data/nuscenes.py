@@ -59,26 +59,6 @@ NUSCENES_GENERAL_CLASSES: tuple[str, ...] = (
     "vehicle.ego",
 )
 
-#: The 16 challenge classes (1..16; 0 = ignore).
-NUSCENES16_CLASSES: tuple[str, ...] = (
-    "barrier",
-    "bicycle",
-    "bus",
-    "car",
-    "construction_vehicle",
-    "motorcycle",
-    "pedestrian",
-    "traffic_cone",
-    "trailer",
-    "truck",
-    "driveable_surface",
-    "other_flat",
-    "sidewalk",
-    "terrain",
-    "manmade",
-    "vegetation",
-)
-
 #: General class name -> challenge class id (0 = ignored). Every general class is listed.
 GENERAL_TO_16: dict[str, int] = {
     "noise": 0,
