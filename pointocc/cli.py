@@ -267,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=0, help="iterations (0: per epoch)")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--no-augment", action="store_true", help="no segmentation augmentation")
+    p.add_argument(
+        "--amp", choices=["auto", "on", "off"], default="auto",
+        help="bf16 autocast: auto = on CUDA only; on = also on CPU (AVX-512/AMX)",
+    )  # fmt: skip
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval", help="metrics of a checkpoint on a data source")

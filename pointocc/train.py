@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
@@ -156,7 +157,8 @@ class Trainer:
         self.config, self.source, self.val, self.s = config, train_source, val_source, settings
         self.out = Path(out_dir)
         self.rank, self.world = _dist_setup()
-        self.log = log if self.rank == 0 else (lambda s: None)
+        self._log = log if self.rank == 0 else (lambda s: None)
+        self._bar_open = False  # a progress bar is on the terminal's current line
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if self.device.type == "cuda":
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
@@ -181,6 +183,12 @@ class Trainer:
         self.step = 0
         self.amp = settings.amp if settings.amp is not None else self.device.type == "cuda"
         self.history: list[dict[str, Any]] = []
+
+    def log(self, message: str) -> None:
+        if self._bar_open:
+            print(file=sys.stderr)
+            self._bar_open = False
+        self._log(message)
 
     # -- checkpoints ---------------------------------------------------------------------------
 
@@ -262,12 +270,16 @@ class Trainer:
                 record = self.train_step()
                 frames += self.s.batch * self.world
                 record = {"iter": self.step, **record}
+                rate = frames / (time.perf_counter() - t0)
+                line = (
+                    f"iter {self.step}/{self.total} loss {record['loss']:.4f} "
+                    f"lr {record['lr']:.2e} {rate:.2f} frames/s"
+                )
                 if self.step % self.s.log_every == 0 or self.step == self.total:
-                    rate = frames / (time.perf_counter() - t0)
-                    self.log(
-                        f"iter {self.step}/{self.total} loss {record['loss']:.4f} "
-                        f"lr {record['lr']:.2e} {rate:.2f} frames/s"
-                    )
+                    self.log(line)
+                elif self.rank == 0 and sys.stderr.isatty():
+                    print(f"\r{_bar(self.step, self.total)} {line}", end="", file=sys.stderr)
+                    self._bar_open = True
                 if self.rank == 0:
                     with open(log_path, "a") as fh:
                         fh.write(json.dumps(record) + "\n")
@@ -306,6 +318,12 @@ class Trainer:
         self.log(format_table(result))
 
 
+def _bar(step: int, total: int, width: int = 24) -> str:
+    """A text progress bar, e.g. [#########...............]."""
+    done = round(width * step / max(total, 1))
+    return "[" + "#" * done + "." * (width - done) + "]"
+
+
 def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{100 * v:.2f}%"
 
@@ -340,6 +358,7 @@ def main_train(args, log=print) -> int:
         iters=args.iters, epochs=args.epochs, batch=args.batch, lr=args.lr,
         warmup_iters=args.warmup, seed=args.seed, log_every=args.log_every,
         checkpoint_every=args.checkpoint_every, augment=not args.no_augment,
+        amp={"auto": None, "on": True, "off": False}[args.amp],
     )  # fmt: skip
     train_source = open_source(args.data, config, "train")
     val_spec = args.val or (args.data if args.data.startswith("synthetic") else None)

@@ -168,6 +168,21 @@ def test_training_on_semantickitti_uses_its_own_class_set(tmp_path, capsys):
     assert doc["iou"]["road"] is not None  # present in the scan
 
 
+def test_bf16_autocast_trains_on_cpu_with_finite_fp32_losses(tmp_path):
+    """--amp on: the model runs under bf16 autocast, the losses stay fp32 and finite, and the
+    weights move and stay float32."""
+    config = get_config("nano-occ")
+    source = open_source("synthetic:1", config)
+    settings = TrainSettings(iters=2, warmup_iters=1, amp=True, log_every=100)
+    trainer = Trainer(config, source, tmp_path, settings, log=lambda s: None)
+    before = trainer.model.tpv_aggregator.classifier.weight.detach().clone()
+    trainer.fit()
+    losses = [json.loads(line)["loss"] for line in open(tmp_path / "train_log.jsonl")]
+    assert len(losses) == 2 and all(np.isfinite(losses))
+    after = trainer.model.tpv_aggregator.classifier.weight
+    assert after.dtype == torch.float32 and not torch.equal(after, before)
+
+
 def test_folder_source_reads_the_nuscenes_seq_layout():
     from conftest import DATA
 
