@@ -23,9 +23,9 @@ import torch
 
 import pointocc
 from pointocc.model import PointOcc, projector_inputs
-from pointocc_runtime.contract import GRAPHS, contracts
+from pointocc_runtime.contract import DEFAULT_CHUNK, GRAPHS, contracts
 from pointocc_runtime.model_dir import FORMAT, FORMAT_VERSION, MANIFEST, sha256_file
-from pointocc_runtime.pipeline import DEFAULT_CHUNK, Pipeline
+from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.synthetic import toy_sweep
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from pointocc_runtime.config import PRESETS, ConfigError, get_config
+from pointocc_runtime.contract import DEFAULT_CHUNK
 from pointocc_runtime.preprocess import PointsError
 
 
@@ -214,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="weights (default: fresh, with a warning)")
     p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
     p.add_argument("--opset", type=int, default=18, help="ai.onnx opset, 18 (default) to 20")
-    p.add_argument("--chunk", type=int, default=65_536, help="queries per head call")
+    p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="queries per head call")
     p.add_argument("--static-head", action="store_true", help="head with a fixed query count")
     p.add_argument("--seed", type=int, default=0, help="seed of fresh weights")
     p.set_defaults(func=_cmd_export)

@@ -286,19 +286,20 @@ class Trainer:
                     if writer:
                         for k, v in record.items():
                             writer.add_scalar(f"train/{k}", v, self.step)
-                if self.s.checkpoint_every and self.step % self.s.checkpoint_every == 0:
+                epoch_end = self.step % self.steps_per_epoch == 0 or self.step == self.total
+                if epoch_end:
+                    self.end_of_epoch(writer)  # checkpoints too
+                elif self.s.checkpoint_every and self.step % self.s.checkpoint_every == 0:
                     self.save()
-                if self.step % self.steps_per_epoch == 0 or self.step == self.total:
-                    self.end_of_epoch(writer)
                 if stop_after is not None and self.step >= stop_after:
-                    self.save()
+                    if not epoch_end:
+                        self.save()
                     return self.history
         except KeyboardInterrupt:
             self.save()
             self.log(f"interrupted: checkpoint at iteration {self.step} in {self.out}")
             raise
-        self.save()
-        return self.history
+        return self.history  # the last iteration ended an epoch, so it is checkpointed
 
     def end_of_epoch(self, writer) -> None:
         epoch = math.ceil(self.step / self.steps_per_epoch)

@@ -23,6 +23,10 @@ FILES = {g: f"{g}.onnx" for g in GRAPHS}
 
 Shape = tuple[int | str, ...]
 
+#: Queries per head call, in PyTorch and in the runtime: bounds the head's peak memory (about
+#: 1.5 KB a query at the paper's widths) without making the per-call overhead visible.
+DEFAULT_CHUNK = 65_536
+
 
 @dataclass(frozen=True)
 class TensorSpec:

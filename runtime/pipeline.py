@@ -20,8 +20,6 @@ from .preprocess import PreparedPoints, occupancy_queries, prepare_points
 from .session import GraphSession
 from .upsample import occupancy_argmax
 
-DEFAULT_CHUNK = 65_536
-
 
 def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
     """(Q, classes) logits -> uint8 labels. Segmentation never predicts class 0 (noise), as the

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANES, PointOccConfig
+from pointocc_runtime.contract import DEFAULT_CHUNK
 from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
 
 from .head import TPVHead, upsample_tpv
@@ -30,9 +31,8 @@ from .neck import FPN
 from .projector import Projector
 from .swin import Swin
 
-#: Default number of queries per head call: bounds the head's peak memory (about 1.5 KB a query
-#: for the paper's widths) without making the per-call overhead visible.
-DEFAULT_QUERY_CHUNK = 65_536
+#: Queries per head call (the same default as the runtime's).
+DEFAULT_QUERY_CHUNK = DEFAULT_CHUNK
 
 
 class CheckpointError(ValueError):
