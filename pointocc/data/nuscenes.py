@@ -104,6 +104,15 @@ OFFICIAL_GENERAL_TO_16: tuple[int, ...] = (
 #: OpenOccupancy-nuScenes grid size [x, y, z] (0.2 m voxels over [-51.2, -51.2, -5, 51.2, 51.2, 3]).
 OPENOCCUPANCY_SIZE: tuple[int, int, int] = (512, 512, 40)
 
+#: OpenOccupancy-nuScenes metric range (x_min, y_min, z_min, x_max, y_max, z_max), LiDAR frame.
+OPENOCCUPANCY_RANGE: tuple[float, float, float, float, float, float] = (
+    -51.2, -51.2, -5.0, 51.2, 51.2, 3.0,
+)  # fmt: skip
+
+#: When resampling, a voxel centre this close (in target cells) below a target face counts as on
+#: it, so centres that lie on a face in exact arithmetic all go to the upper cell despite rounding.
+FACE_TOLERANCE = 1e-6
+
 #: Scene names of the v1.0-mini splits.
 MINI_SPLITS: dict[str, tuple[str, ...]] = {
     "mini_train": (
@@ -233,6 +242,54 @@ def panoptic_instance(npz_data: np.ndarray) -> np.ndarray:
     return (np.asarray(npz_data).astype(np.int64) % 1000).astype(np.uint16)
 
 
+def _openoccupancy_rows(rows: np.ndarray, size: tuple[int, int, int]) -> np.ndarray:
+    """Checked OpenOccupancy rows as int64 [N, 4] (z, y, x, cls) for a grid of `size` [X, Y, Z]."""
+    rows = np.asarray(rows)
+    if rows.ndim != 2 or rows.shape[1] != 4:
+        raise ValueError(f"OpenOccupancy rows must be [N, 4] (z, y, x, cls), found {rows.shape}")
+    rows = rows.astype(np.int64)
+    if rows.shape[0] == 0:
+        return rows
+    z, y, x, cls = rows.T
+    for name, v, n in (("x", x, size[0]), ("y", y, size[1]), ("z", z, size[2])):
+        if v.min() < 0 or v.max() >= n:
+            raise ValueError(
+                f"OpenOccupancy {name} indices must be in 0..{n - 1} for a grid of {size}, found "
+                f"{int(v.min())}..{int(v.max())}"
+            )
+    if cls.min() < 0 or cls.max() >= 255:
+        raise ValueError(f"OpenOccupancy classes must be in 0..254, found {cls.min()}..{cls.max()}")
+    return rows
+
+
+def _majority(
+    index: np.ndarray, cls: np.ndarray, noise_last: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """The most frequent class per index, ties going to the smallest class id.
+
+    Args:
+        index: int64 [N] voxel index of every vote.
+        cls: int64 [N] class of every vote, 0..254 (0 = noise).
+        noise_last: rank noise (0) below every other class, so it wins only where it is alone.
+
+    Returns:
+        (int64 [V] sorted unique indices, int64 [V] their winning class).
+    """
+    pairs, counts = np.unique(index * 256 + cls, return_counts=True)
+    pi, pc = pairs // 256, pairs % 256
+    noise_rank = (pc == 0) if noise_last else np.zeros(len(pc), bool)
+    order = np.lexsort((pc, -counts, noise_rank, pi))  # per index: best rank, most votes, smallest
+    pi, pc = pi[order], pc[order]
+    first = np.ones(len(pi), bool)
+    first[1:] = pi[1:] != pi[:-1]
+    return pi[first], pc[first]
+
+
+def _as_label(cls: np.ndarray) -> np.ndarray:
+    """OpenOccupancy classes (int [V]) as labels (uint8 [V]): noise 0 -> 255 (ignore)."""
+    return np.where(cls == 0, 255, cls).astype(np.uint8)
+
+
 def openoccupancy_dense(
     rows: np.ndarray, size: tuple[int, int, int] = OPENOCCUPANCY_SIZE
 ) -> np.ndarray:
@@ -248,32 +305,99 @@ def openoccupancy_dense(
     Returns:
         uint8 [X, Y, Z], 0 = empty, 1..16 classes, 255 = ignore.
     """
-    rows = np.asarray(rows)
-    if rows.ndim != 2 or rows.shape[1] != 4:
-        raise ValueError(f"OpenOccupancy rows must be [N, 4] (z, y, x, cls), found {rows.shape}")
+    rows = _openoccupancy_rows(rows, size)
     sx, sy, sz = size
     out = np.zeros((sx, sy, sz), np.uint8)
     if rows.shape[0] == 0:
         return out
-    rows = rows.astype(np.int64)
     z, y, x, cls = rows.T
-    for name, v, n in (("x", x, sx), ("y", y, sy), ("z", z, sz)):
-        if v.min() < 0 or v.max() >= n:
-            raise ValueError(
-                f"OpenOccupancy {name} indices must be in 0..{n - 1} for a grid of {size}, found "
-                f"{int(v.min())}..{int(v.max())}"
-            )
-    if cls.min() < 0 or cls.max() >= 255:
-        raise ValueError(f"OpenOccupancy classes must be in 0..254, found {cls.min()}..{cls.max()}")
-    voxel = (x * sy + y) * sz + z
-    pairs, counts = np.unique(voxel * 256 + cls, return_counts=True)
-    pv, pc = pairs // 256, pairs % 256
-    order = np.lexsort((pc, -counts, pv))  # per voxel: most rows first, then smallest class
-    pv, pc = pv[order], pc[order]
-    first = np.ones(len(pv), bool)
-    first[1:] = pv[1:] != pv[:-1]
-    winner = pc[first]
-    out.reshape(-1)[pv[first]] = np.where(winner == 0, 255, winner).astype(np.uint8)
+    voxel, winner = _majority((x * sy + y) * sz + z, cls)
+    out.reshape(-1)[voxel] = _as_label(winner)
+    return out
+
+
+def check_occ_grid(
+    occ_size: Sequence[int], occ_range: Sequence[float]
+) -> tuple[tuple[int, int, int], tuple[float, ...]]:
+    """`occ_size` as three positive ints and `occ_range` as six floats, max > min per axis.
+
+    Raises:
+        ValueError: naming what was expected and what was found.
+    """
+    size = tuple(int(n) for n in occ_size)
+    if len(size) != 3 or min(size) < 1 or any(n != s for n, s in zip(size, occ_size)):
+        raise ValueError(f"occ_size must be three positive ints [X, Y, Z], found {occ_size}")
+    bounds = tuple(float(v) for v in occ_range)
+    if len(bounds) != 6 or not np.isfinite(bounds).all():
+        raise ValueError(
+            f"occ_range must be six finite floats (x_min, y_min, z_min, x_max, y_max, z_max), "
+            f"found {occ_range}"
+        )
+    if any(hi <= lo for lo, hi in zip(bounds[:3], bounds[3:])):
+        raise ValueError(f"occ_range {bounds} needs max > min on every axis")
+    return size, bounds
+
+
+def _cell_of(
+    centres: np.ndarray, occ_size: tuple[int, int, int], occ_range: tuple[float, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Target cell of metric points: half-open cells, faces within `FACE_TOLERANCE` snap up.
+
+    Args:
+        centres: float64 [V, 3] metric (x, y, z).
+        occ_size, occ_range: the target grid (checked by `check_occ_grid`).
+
+    Returns:
+        (bool [V] inside the grid, int64 [V'] flat index [X, Y, Z] of the inside points).
+    """
+    lo, hi, n = np.array(occ_range[:3]), np.array(occ_range[3:]), np.array(occ_size)
+    cell = np.floor((centres - lo) / ((hi - lo) / n) + FACE_TOLERANCE).astype(np.int64)
+    inside = ((cell >= 0) & (cell < n)).all(axis=1)
+    return inside, np.ravel_multi_index(tuple(cell[inside].T), occ_size)
+
+
+def openoccupancy_resampled(
+    rows: np.ndarray, occ_size: Sequence[int], occ_range: Sequence[float]
+) -> np.ndarray:
+    """OpenOccupancy labels resampled onto any grid `occ_size` over `occ_range`.
+
+    The rows index the native grid (`OPENOCCUPANCY_SIZE` over `OPENOCCUPANCY_RANGE`). First every
+    native voxel gets its label as in `openoccupancy_dense` (duplicate rows: majority, ties to the
+    smallest class, noise included). Then each labelled native voxel votes, by its metric centre,
+    for the target voxel holding that centre (cells are half-open [min, max); a centre on a face,
+    up to `FACE_TOLERANCE` cells, goes to the upper cell; centres outside `occ_range` are dropped).
+    Each target voxel takes:
+        - the most frequent non-noise class among its votes, ties to the smallest class id, when
+          at least one vote is not noise (noise never outvotes a class);
+        - 255 (ignore) when all its votes are noise;
+        - 0 (empty) when it has no vote.
+    On the native grid every target voxel holds exactly one native voxel, so the result equals
+    `openoccupancy_dense(rows)`.
+
+    Args:
+        rows: integer [N, 4], rows [z, y, x, cls] into the native 512 x 512 x 40 grid.
+        occ_size: target grid size [X, Y, Z].
+        occ_range: target range (x_min, y_min, z_min, x_max, y_max, z_max), LiDAR frame, metres.
+
+    Returns:
+        uint8 [X, Y, Z], 0 = empty, 1..16 classes, 255 = ignore.
+    """
+    size, bounds = check_occ_grid(occ_size, occ_range)
+    rows = _openoccupancy_rows(rows, OPENOCCUPANCY_SIZE)
+    out = np.zeros(size, np.uint8)
+    if rows.shape[0] == 0:
+        return out
+    z, y, x, cls = rows.T
+    sx, sy, sz = OPENOCCUPANCY_SIZE
+    voxel, label = _majority((x * sy + y) * sz + z, cls)  # one label per native voxel
+    native = np.stack(np.unravel_index(voxel, OPENOCCUPANCY_SIZE), axis=1)  # [V, 3] (x, y, z)
+    lo, hi = np.array(OPENOCCUPANCY_RANGE[:3]), np.array(OPENOCCUPANCY_RANGE[3:])
+    centres = lo + (native + 0.5) * ((hi - lo) / np.array(OPENOCCUPANCY_SIZE))  # [V, 3] metres
+    inside, target = _cell_of(centres, size, bounds)
+    if target.size == 0:
+        return out
+    target, winner = _majority(target, label[inside], noise_last=True)
+    out.reshape(-1)[target] = _as_label(winner)
     return out
 
 
@@ -497,6 +621,23 @@ def split_scene_names(
     return list(splits[split])
 
 
+def _occupancy_grid(
+    occ_size: Sequence[int], occ_range: Sequence[float]
+) -> tuple[tuple[int, int, int], tuple[float, ...]]:
+    """A checked occupancy grid for `NuScenesSource`; it must overlap the OpenOccupancy range."""
+    try:
+        size, bounds = check_occ_grid(occ_size, occ_range)
+    except ValueError as e:
+        raise SourceError(str(e)) from e
+    native = OPENOCCUPANCY_RANGE
+    if any(bounds[a + 3] <= native[a] or bounds[a] >= native[a + 3] for a in range(3)):
+        raise SourceError(
+            f"occ_range {bounds} does not overlap the OpenOccupancy range {native}: every "
+            "occupancy label would be empty; use a range inside the OpenOccupancy one"
+        )
+    return size, bounds
+
+
 class NuScenesSource(Sequence):
     """The LIDAR_TOP key frames of a nuScenes release, optionally with earlier sweeps merged.
 
@@ -513,7 +654,9 @@ class NuScenesSource(Sequence):
         - point_labels: uint8 [N] 16-class ids from lidarseg (sweep points 0 = ignore), or None
           when the release has no lidarseg labels.
         - occupancy: uint8 `occ_size` from OpenOccupancy (`<occupancy_root>/scene_<scene token>/
-          occupancy/<lidar token>.npy`), or None without `occupancy_root`.
+          occupancy/<lidar token>.npy`), or None without `occupancy_root`. On the native grid
+          (`OPENOCCUPANCY_SIZE` over `OPENOCCUPANCY_RANGE`) by `openoccupancy_dense`, on any
+          other grid by `openoccupancy_resampled`.
 
     Args:
         dataroot: the nuScenes folder (holding samples/, sweeps/, lidarseg/ and the version folder).
@@ -521,7 +664,9 @@ class NuScenesSource(Sequence):
         split: see `split_scene_names`.
         sweeps: how many earlier sweeps to merge (0 = key frame only; 10 for occupancy).
         occupancy_root: the OpenOccupancy ground-truth folder, or None.
-        occ_size: the OpenOccupancy grid size.
+        occ_size: the occupancy grid size [X, Y, Z] of the frames (a config's occ_size).
+        occ_range: the occupancy grid range (x_min, y_min, z_min, x_max, y_max, z_max) of the
+            frames (a config's occ_range); it must overlap `OPENOCCUPANCY_RANGE`.
     """
 
     def __init__(
@@ -532,6 +677,7 @@ class NuScenesSource(Sequence):
         sweeps: int = 0,
         occupancy_root: str | Path | None = None,
         occ_size: tuple[int, int, int] = OPENOCCUPANCY_SIZE,
+        occ_range: tuple[float, float, float, float, float, float] = OPENOCCUPANCY_RANGE,
     ):
         self.dataroot = Path(dataroot)
         self.version = version
@@ -541,7 +687,7 @@ class NuScenesSource(Sequence):
         self.occupancy_root = Path(occupancy_root) if occupancy_root is not None else None
         if self.occupancy_root is not None and not self.occupancy_root.is_dir():
             raise SourceError(f"OpenOccupancy folder {self.occupancy_root} is not a directory")
-        self.occ_size = tuple(occ_size)
+        self.occ_size, self.occ_range = _occupancy_grid(occ_size, occ_range)
         table_dir = self.dataroot / version
         if not table_dir.is_dir():
             raise SourceError(f"nuScenes tables {table_dir} not found (dataroot/version)")
@@ -643,8 +789,17 @@ class NuScenesSource(Sequence):
             path = self.occupancy_root / f"scene_{scene_token}" / "occupancy" / f"{token}.npy"
             if not path.is_file():
                 raise SourceError(f"OpenOccupancy ground truth {path} is missing")
-            occupancy = openoccupancy_dense(np.load(path), self.occ_size)
+            occupancy = self._occupancy(path)
         return Frame(token, points, labels, occupancy)
+
+    def _occupancy(self, path: Path) -> np.ndarray:
+        """uint8 `occ_size` labels of one OpenOccupancy file, resampled off the native grid."""
+        try:
+            if (self.occ_size, self.occ_range) == (OPENOCCUPANCY_SIZE, OPENOCCUPANCY_RANGE):
+                return openoccupancy_dense(np.load(path))
+            return openoccupancy_resampled(np.load(path), self.occ_size, self.occ_range)
+        except ValueError as e:
+            raise SourceError(f"{path}: {e}") from e
 
     def _map(self, general: np.ndarray) -> np.ndarray:
         table = self.label_table

@@ -12,7 +12,9 @@
                               Segmentation configs: key frame only, lidarseg labels mapped to the
                               16 classes. Occupancy configs: the key frame + 10 earlier sweeps,
                               with the OpenOccupancy ground truth under OCCROOT (required,
-                              OCCROOT/scene_<scene token>/occupancy/<lidar token>.npy)
+                              OCCROOT/scene_<scene token>/occupancy/<lidar token>.npy),
+                              resampled onto the config's occ_size / occ_range when they differ
+                              from OpenOccupancy's 512 x 512 x 40 grid
     semantickitti:PATH[:SEQUENCES]
                               SemanticKITTI scans with 19-class labels; PATH holds sequences/ or
                               *.bin + *.label; SEQUENCES comma-separated (default 00-07,09,10 for
@@ -140,7 +142,7 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
             )
         return FolderSource(path, pattern or "*")
     if kind == "nuscenes":
-        from .nuscenes import OPENOCCUPANCY_SIZE, NuScenesSource
+        from .nuscenes import NuScenesSource
 
         dataroot, _, rest = rest.partition(":")
         version, _, occ_root = rest.partition(":")
@@ -162,12 +164,15 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
                 f"occupancy config {config.name!r} needs the OpenOccupancy ground truth: "
                 "nuscenes:DATAROOT:VERSION:OCCROOT"
             )
-        if tuple(config.occ_size) != OPENOCCUPANCY_SIZE:
-            raise SourceError(
-                f"OpenOccupancy labels are {OPENOCCUPANCY_SIZE} voxels but {config.name!r} "
-                f"predicts {tuple(config.occ_size)}; use a config with that occ_size"
-            )
-        return NuScenesSource(dataroot, version, split, sweeps=10, occupancy_root=occ_root)
+        return NuScenesSource(
+            dataroot,
+            version,
+            split,
+            sweeps=10,
+            occupancy_root=occ_root,
+            occ_size=config.occ_size,
+            occ_range=config.occ_range,
+        )
     if kind == "semantickitti":
         from .semantickitti import TRAIN_SEQUENCES, VAL_SEQUENCES, SemanticKittiSource
 
