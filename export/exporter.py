@@ -1,4 +1,4 @@
-"""`pointocc export`: a PointOcc model -> a model directory of three checked ONNX graphs.
+"""`pointocc export`: a PointOcc model -> a model directory of checked ONNX graphs.
 
 Everything is written into a temporary directory beside the target and renamed into place at the
 end, so an interrupted export leaves nothing half-written. Each graph is exported from the very
@@ -22,16 +22,19 @@ import onnx
 import torch
 
 import pointocc
-from pointocc.model import PointOcc, projector_inputs
-from pointocc_runtime.contract import DEFAULT_CHUNK, GRAPHS, contracts
+from pointocc.model import PointOcc
+from pointocc_runtime.contract import DEFAULT_CHUNK, DEFAULT_GRID_CHUNK, contracts, graph_names
 from pointocc_runtime.model_dir import FORMAT, FORMAT_VERSION, MANIFEST, sha256_file
-from pointocc_runtime.pipeline import Pipeline
+from pointocc_runtime.pipeline import Pipeline, padded, projector_feed
 from pointocc_runtime.preprocess import prepare_points
+from pointocc_runtime.sampling import grid_tables, point_tables
 from pointocc_runtime.synthetic import toy_sweep
 
 from .checks import check_graph
+from .flops import backbone_macs
 from .graphs import export_graph
 from .parity import graph_parity, torch_reference
+from .quantize import PRECISIONS, QUANTISED_GRAPHS, quantise_graph
 from .weights import fingerprint
 
 #: opset 18: the first with ScatterElements(reduction="max") (the projector's pooling), and
@@ -52,7 +55,9 @@ def export_model(
     out_dir: str | Path,
     opset: int = DEFAULT_OPSET,
     chunk: int = DEFAULT_CHUNK,
+    grid_chunk: int = DEFAULT_GRID_CHUNK,
     static_head: bool = False,
+    precision: str = "fp32",
     points: np.ndarray | None = None,
     weights: dict[str, Any] | None = None,
     log: Callable[[str], None] = print,
@@ -64,7 +69,9 @@ def export_model(
         out_dir: target directory.
         opset: ai.onnx opset (18, 19 or 20).
         chunk: queries per head call; the static head takes exactly this many.
-        static_head: export the head with a fixed query count instead of a dynamic one.
+        grid_chunk: occupancy-grid columns per grid_head call (likewise).
+        static_head: export the heads with a fixed query / column count instead of dynamic.
+        precision: "fp32" (exact, the default) or "int8" (`quantize`).
         points: example sweep for tracing and the parity check (default: a generated one).
         weights: where the weights came from (`weights.build_model`), for the manifest.
 
@@ -75,6 +82,10 @@ def export_model(
         raise ExportError(f"opset {opset} is not supported; choose one of {SUPPORTED_OPSETS}")
     if chunk < 2:
         raise ExportError(f"--chunk must be at least 2 queries, got {chunk}")
+    if precision not in PRECISIONS:
+        raise ExportError(f"precision {precision!r} is not supported; choose one of {PRECISIONS}")
+    if grid_chunk < 2:
+        raise ExportError(f"--grid-chunk must be at least 2 columns, got {grid_chunk}")
     out = Path(out_dir).resolve()
     if out.exists() and not (out / MANIFEST).is_file() and any(out.iterdir()):
         raise ExportError(
@@ -83,7 +94,9 @@ def export_model(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
     try:
-        manifest = _export_into(model, tmp, opset, chunk, static_head, points, weights, log)
+        manifest = _export_into(
+            model, tmp, opset, chunk, grid_chunk, static_head, precision, points, weights, log
+        )
         _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -91,21 +104,46 @@ def export_model(
     return manifest
 
 
-def _export_into(model, tmp, opset, chunk, static_head, points, weights, log):
+def graph_examples(
+    graphs: dict[str, torch.nn.Module],
+    config,
+    prepared,
+    chunk: int,
+    grid_chunk: int,
+    static_head: bool,
+) -> dict[str, list[torch.Tensor]]:
+    """Example inputs of every graph, each the previous graph's PyTorch output on one sweep."""
+    tensors = lambda feed: [torch.from_numpy(np.ascontiguousarray(v)) for v in feed.values()]  # noqa: E731
+    proj_in = tensors(projector_feed(prepared))
+    with torch.no_grad():
+        planes = list(graphs["projector"](*proj_in))
+        tpv = list(graphs["backbone"](*planes))  # tpv_hw, tpv_wd, tpv_dh[, grid_table]
+    n = chunk if static_head else min(chunk, 4096)
+    queries = prepared.queries[:n]
+    tables = point_tables(queries, config)
+    examples = {
+        "projector": proj_in,
+        "backbone": planes,
+        "head": tpv[:3] + tensors(padded(tables, n) if static_head else tables),
+    }
+    if config.task == "occ":
+        g = grid_chunk if static_head else min(grid_chunk, 256)
+        columns = {k: v[:g] for k, v in grid_tables(config).columns.items()}
+        examples["grid_head"] = [tpv[0], *tpv[3:]] + tensors(columns)
+    return examples
+
+
+def _export_into(
+    model, tmp, opset, chunk, grid_chunk, static_head, precision, points, weights, log
+):
     config = model.config
     model.eval()
-    cons = contracts(config, chunk if static_head else None)
+    cons = contracts(config, chunk if static_head else None, grid_chunk if static_head else None)
+    names = graph_names(config)
     points = toy_sweep(EXAMPLE_POINTS, seed=0) if points is None else points
     prepared = prepare_points(points, config)
     graphs = model.graphs()
-    with torch.no_grad():
-        proj_in = projector_inputs(prepared)
-        planes = list(graphs["projector"](*proj_in))
-        tpv = list(graphs["backbone"](*planes))
-    q = torch.from_numpy(prepared.queries[: chunk if static_head else min(chunk, 4096)])
-    if static_head and q.shape[0] < chunk:
-        q = torch.cat([q, q[:1].expand(chunk - q.shape[0], 3)])
-    examples = {"projector": proj_in, "backbone": planes, "head": tpv + [q]}
+    examples = graph_examples(graphs, config, prepared, chunk, grid_chunk, static_head)
     metadata = {
         "pointocc.format": FORMAT,
         "pointocc.format_version": str(FORMAT_VERSION),
@@ -113,7 +151,7 @@ def _export_into(model, tmp, opset, chunk, static_head, points, weights, log):
         "pointocc.config": config.to_json(),
     }
     report: dict[str, dict[str, Any]] = {}
-    for name in GRAPHS:
+    for name in names:
         contract = cons[name]
         log(f"exporting {contract.file} ...")
         t0 = time.perf_counter()
@@ -123,6 +161,11 @@ def _export_into(model, tmp, opset, chunk, static_head, points, weights, log):
         check_graph(onx, contract)
         path = tmp / contract.file
         onnx.save(onx, str(path))
+        if name in QUANTISED_GRAPHS[precision]:
+            del onx
+            quantise_graph(path, precision)
+            onx = onnx.load(str(path))
+            check_graph(onx, contract)
         report[name] = {
             "seconds": time.perf_counter() - t0,
             "bytes": path.stat().st_size,
@@ -140,10 +183,13 @@ def _export_into(model, tmp, opset, chunk, static_head, points, weights, log):
         "weights": weights or {"source": "unknown", "fingerprint": fingerprint(model)},
         "config": config.to_dict(),
         "classes": {"names": list(config.class_names), "colours": list(config.class_colours)},
+        "precision": precision,
+        "backbone_macs": backbone_macs(config),
         "query_chunk": chunk,
+        "grid_chunk": grid_chunk,
         "graphs": {
             name: {**cons[name].to_dict(), "sha256": sha256_file(tmp / cons[name].file)}
-            for name in GRAPHS
+            for name in names
         },
     }
     _write_json(tmp / MANIFEST, manifest)
@@ -157,7 +203,7 @@ def _export_into(model, tmp, opset, chunk, static_head, points, weights, log):
     }
     manifest["export_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     _write_json(tmp / MANIFEST, manifest)
-    for name in GRAPHS:
+    for name in names:
         r = manifest["export"][name]
         log(
             f"  {cons[name].file:<15} {r['bytes'] / 1e6:8.1f} MB {r['nodes']:6d} nodes  "

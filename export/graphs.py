@@ -22,14 +22,29 @@ from pointocc_runtime.contract import GraphContract
 MIN_SIZE = {"N": 2}
 
 
-def dynamic_shapes(contract: GraphContract) -> tuple[dict[int, object], ...]:
+def dynamic_shapes(contract: GraphContract) -> tuple[tuple[dict[int, object], ...]]:
+    """Per input, {axis: Dim}, packed for `Flat`'s single *inputs parameter."""
     dims = {
         name: torch.export.Dim(name, min=MIN_SIZE.get(name, 1)) for name in contract.dynamic_axes
     }
-    return tuple(
-        {axis: dims[d] for axis, d in enumerate(spec.shape) if isinstance(d, str)}
-        for spec in contract.inputs
+    return (
+        tuple(
+            {axis: dims[d] for axis, d in enumerate(spec.shape) if isinstance(d, str)}
+            for spec in contract.inputs
+        ),
     )
+
+
+class Flat(nn.Module):
+    """module(*inputs) behind one variadic signature, so every graph declares its dynamic axes
+    the same way (a graph like the projector takes a variable number of inputs)."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, *inputs: Tensor):
+        return self.module(*inputs)
 
 
 def export_graph(
@@ -54,7 +69,7 @@ def export_graph(
     ):
         warnings.simplefilter("ignore")
         program = torch.onnx.export(
-            module,
+            Flat(module),
             tuple(example),
             dynamo=True,
             opset_version=opset,

@@ -1,7 +1,10 @@
 """Numerical parity of the ONNX pipeline against the PyTorch model, per graph and end to end.
 
-Per graph, each ONNX graph is fed exactly the inputs its PyTorch module received, so a difference
-is that graph's alone. For every output: max_abs = max |a - b|, max_rel = max |a - b| / max |b|
+Per graph, each ONNX graph is fed exactly the inputs its PyTorch module (`pointocc.model.deploy`)
+received, so a difference is that graph's alone. `rewrite` compares the deployed modules' logits
+in PyTorch with the faithful model's (the exact rewrites, up to rounding); `end_to_end` the ONNX
+pipeline's logits from the raw points with the faithful model's.
+For every output: max_abs = max |a - b|, max_rel = max |a - b| / max |b|
 (b the PyTorch tensor), cosine of the flattened tensors; a graph reports its worst output.
 End to end, the ONNX pipeline runs from the raw points on its own and its labels are compared
 with PyTorch's. `deterministic`: repeated onnxruntime runs give bitwise identical logits.
@@ -19,13 +22,20 @@ import torch
 
 from pointocc.model import PointOcc, occupancy_labels, projector_inputs
 from pointocc_runtime.config import PLANES
+from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, contracts
 from pointocc_runtime.pipeline import Pipeline, labels_from_logits, projector_feed
-from pointocc_runtime.preprocess import occupancy_queries, prepare_points
+from pointocc_runtime.preprocess import prepare_points
+from pointocc_runtime.sampling import grid_tables, point_tables
+
+from .quantize import QUANTISED_GRAPHS
 
 #: Acceptance thresholds (the export issue's): float32 graphs within 1e-4 of PyTorch relative to
 #: the tensor's scale; labels agree on 99.99% of points or voxels.
 MAX_REL = 1e-4
 MIN_LABEL_AGREEMENT = 0.9999
+#: A reduced-precision directory (`export --precision int8`) passes on labels alone, at the
+#: speed issue's bar; its quantised graphs' differences are reported, not bounded.
+REDUCED_MIN_LABEL_AGREEMENT = 0.99
 THREADS_MAX_REL = 1e-6
 
 
@@ -51,35 +61,49 @@ def worst(stats: list[dict[str, float]]) -> dict[str, float]:
 
 
 def torch_reference(model: PointOcc, points: np.ndarray, chunk: int) -> dict[str, Any]:
-    """Every graph boundary of the PyTorch model on one sweep."""
+    """Every graph boundary of the deployed modules in PyTorch on one sweep, and the faithful
+    model's logits at the points and (occupancy) on the grid, with its labels."""
     config = model.config
     prepared = prepare_points(points, config)
     graphs = model.graphs()
+    feed = projector_feed(prepared)
+    occ = config.task == "occ"
+    queries = prepared.queries
+    ref: dict[str, Any] = {"prepared": prepared, "feed": feed}
     with torch.no_grad():
-        planes = graphs["projector"](*projector_inputs(prepared))
-        tpv = graphs["backbone"](*planes)
-        if config.task == "seg":
-            queries = prepared.queries
+        planes = graphs["projector"](*[torch.from_numpy(v) for v in feed.values()])
+        rows = graphs["backbone"](*planes)  # tpv_hw, tpv_wd, tpv_dh[, grid_table]
+        parts = []
+        for a in range(0, len(queries), chunk):
+            tables = point_tables(queries[a : a + chunk], config)
+            parts.append(graphs["head"](*rows[:3], *[torch.from_numpy(v) for v in tables.values()]))
+        ref["point_deployed"] = torch.cat(parts).numpy()  # (N, classes)
+        tpv = model.encode(*model.project(*projector_inputs(prepared)))
+        ref["point_logits"] = model.query_logits(tpv, torch.from_numpy(queries), chunk).numpy()
+        if occ:
+            columns = grid_tables(config).columns
+            step = DEFAULT_GRID_CHUNK
+            grid_head, grid_in = graphs["grid_head"], [rows[0], *rows[3:]]
+            grid = torch.cat([
+                grid_head(*grid_in, *[torch.from_numpy(v[a : a + step]) for v in columns.values()])
+                for a in range(0, len(columns["hw_index"]), step)
+            ])  # (X*Y, Z, classes)  # fmt: skip
+            k = config.num_classes
+            ref["grid_deployed"] = grid.permute(2, 0, 1).reshape(k, *config.occ_coarse_size).numpy()
+            coarse = model.occupancy_logits(tpv, chunk)
+            ref["logits"] = coarse.numpy()
+            ref["labels"] = occupancy_labels(coarse, config.occ_coarse_ratio).numpy()
         else:
-            queries = occupancy_queries(config)
-        logits = model.query_logits(tpv, torch.from_numpy(queries), chunk)
-        if config.task == "seg":
-            labels = labels_from_logits(logits.numpy(), "seg")
-        else:
-            coarse = logits.t().reshape(config.num_classes, *config.occ_coarse_size)
-            labels = occupancy_labels(coarse, config.occ_coarse_ratio).numpy()
-    return {
-        "prepared": prepared,
-        "planes": [x.numpy() for x in planes],
-        "tpv": [x.numpy() for x in tpv],
-        "queries": queries,
-        "logits": logits.numpy(),
-        "labels": labels,
-    }
+            ref["logits"] = ref["point_logits"]
+            ref["labels"] = labels_from_logits(ref["logits"], "seg")
+    ref["planes"] = [x.numpy() for x in planes]
+    names = contracts(config)["backbone"].output_names
+    ref["rows"] = {n: x.numpy() for n, x in zip(names, rows)}
+    return ref
 
 
 def run_pipeline(pipeline: Pipeline, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(labels, logits) of the ONNX pipeline from raw points."""
+    """(labels, logits) of the ONNX pipeline from raw points (coarse logits for occupancy)."""
     if pipeline.config.task == "seg":
         labels, logits = pipeline.segment(points, return_logits=True)
         return labels, logits
@@ -88,22 +112,28 @@ def run_pipeline(pipeline: Pipeline, points: np.ndarray) -> tuple[np.ndarray, np
 
 
 def graph_parity(pipeline: Pipeline, ref: dict[str, Any]) -> dict[str, Any]:
-    """Per-graph differences, each graph fed PyTorch's own inputs."""
+    """Per-graph differences, each graph fed PyTorch's own inputs; and `rewrite`: the deployed
+    modules' logits in PyTorch against the faithful model's."""
     s = pipeline.sessions
     outputs: dict[str, dict[str, float]] = {}
-    proj = s["projector"].run(projector_feed(ref["prepared"]))
+    proj = s["projector"].run(ref["feed"])
     for p, a, b in zip(PLANES, proj, ref["planes"]):
         outputs[f"projector.{p}"] = compare(a, b)
-    tpv = s["backbone"].run(dict(zip(PLANES, ref["planes"])))
-    for p, a, b in zip(PLANES, tpv, ref["tpv"]):
-        outputs[f"backbone.tpv_{p}"] = compare(a, b)
-    logits = pipeline.query(ref["tpv"], ref["queries"])
-    outputs["head.logits"] = compare(logits, ref["logits"])
-    graphs = {
-        g: worst([v for k, v in outputs.items() if k.startswith(g + ".")])
-        for g in ("projector", "backbone", "head")
-    }
-    return {"graphs": graphs, "outputs": outputs}
+    rows = s["backbone"].run(dict(zip(PLANES, ref["planes"])))
+    for a, (name, b) in zip(rows, ref["rows"].items()):
+        outputs[f"backbone.{name}"] = compare(a, b)
+    logits = pipeline.query(ref["rows"], ref["prepared"].queries)
+    outputs["head.logits"] = compare(logits, ref["point_deployed"])
+    rewrite = [compare(ref["point_deployed"], ref["point_logits"])]
+    names = ["projector", "backbone", "head"]
+    if pipeline.config.task == "occ":
+        outputs["grid_head.logits"] = compare(
+            pipeline.grid_logits(ref["rows"]), ref["grid_deployed"]
+        )
+        rewrite.append(compare(ref["grid_deployed"], ref["logits"]))
+        names.append("grid_head")
+    graphs = {g: worst([v for k, v in outputs.items() if k.startswith(g + ".")]) for g in names}
+    return {"graphs": graphs, "outputs": outputs, "rewrite": worst(rewrite)}
 
 
 def parity(
@@ -121,6 +151,7 @@ def parity(
     """
     model.eval()
     two = Pipeline.from_dir(model_dir, threads=2)
+    two_model = two.model
     chunk = two.model.query_chunk
     log(f"PyTorch reference on {len(points):,} points ...")
     ref = torch_reference(model, points, chunk)
@@ -142,14 +173,24 @@ def parity(
         and compare(one_logits, logits)["max_rel"] <= THREADS_MAX_REL
     )
     agreement = float((labels == ref["labels"]).mean())
-    passed = (
-        all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values())
-        and agreement >= MIN_LABEL_AGREEMENT
-        and deterministic
-        and threads_equal
-    )
+    doc["end_to_end"] = compare(logits, ref["logits"])
+    precision = two_model.precision
+    if precision == "fp32":
+        passed = (
+            all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values())
+            and doc["end_to_end"]["max_rel"] <= MAX_REL
+            and agreement >= MIN_LABEL_AGREEMENT
+        )
+    else:
+        exact = [g for g in doc["graphs"] if g not in QUANTISED_GRAPHS[precision]]
+        passed = (
+            all(doc["graphs"][g]["max_rel"] <= MAX_REL for g in exact)
+            and agreement >= REDUCED_MIN_LABEL_AGREEMENT
+        )
+    passed = passed and doc["rewrite"]["max_rel"] <= MAX_REL and deterministic and threads_equal
     return {
         **doc,
+        "precision": precision,
         "label_agreement": agreement,
         "deterministic": bool(deterministic),
         "threads_equal": threads_equal,
@@ -158,15 +199,23 @@ def parity(
     }
 
 
+def _bar(precision: str) -> str:
+    if precision == "fp32":
+        return f"max_rel <= {MAX_REL:g}, labels >= {MIN_LABEL_AGREEMENT * 100:g}%"
+    return f"{precision}: labels >= {REDUCED_MIN_LABEL_AGREEMENT * 100:g}%"
+
+
 def format_parity(doc: dict[str, Any]) -> str:
     lines = [f"{'graph.output':<22} {'max_abs':>10} {'max_rel':>10} {'cosine':>12}"]
     for name, s in doc["outputs"].items():
+        lines.append(f"{name:<22} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
+    for name in ("rewrite", "end_to_end"):
+        s = doc[name]
         lines.append(f"{name:<22} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
     lines.append("")
     lines.append(
         f"label agreement {doc['label_agreement'] * 100:.4f}%   deterministic "
         f"{doc['deterministic']}   threads_equal {doc['threads_equal']}   "
-        f"{'PASSED' if doc['passed'] else 'FAILED'} (max_rel <= {MAX_REL:g}, labels >= "
-        f"{MIN_LABEL_AGREEMENT * 100:g}%)"
+        f"{'PASSED' if doc['passed'] else 'FAILED'} ({_bar(doc.get('precision', 'fp32'))})"
     )
     return "\n".join(lines)

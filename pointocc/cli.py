@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from pointocc_runtime.config import PRESETS, ConfigError, get_config
-from pointocc_runtime.contract import DEFAULT_CHUNK
+from pointocc_runtime.contract import DEFAULT_CHUNK, DEFAULT_GRID_CHUNK
 from pointocc_runtime.preprocess import PointsError
 
 
@@ -74,7 +74,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         args.out,
         opset=args.opset,
         chunk=args.chunk,
+        grid_chunk=args.grid_chunk,
         static_head=args.static_head,
+        precision=args.precision,
         weights=weights,
     )
     print(f"wrote {args.out} (peak RSS {manifest['export_peak_rss_mb']:.0f} MB)")
@@ -128,20 +130,45 @@ def _cmd_parity(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from pointocc_runtime.bench import bench, format_bench
+    from pointocc_runtime.bench import bench, format_bench, resample_points, with_throughput
+    from pointocc_runtime.flops import stage_macs
     from pointocc_runtime.pipeline import Pipeline
+    from pointocc_runtime.preprocess import prepare_points
 
     pipeline = Pipeline.from_dir(args.model, threads=args.threads)
     points = _load_points(args)
-    torch_frame = None
+    model = None
     if args.torch:
-        from pointocc_export.timing import torch_frame_timer
         from pointocc_export.weights import model_for_dir
 
-        torch_frame = torch_frame_timer(model_for_dir(args.model, args.checkpoint), points)
+        model = model_for_dir(args.model, args.checkpoint)
     log = (lambda s: print(s, file=sys.stderr)) if args.json else print
-    doc = bench(pipeline, points, runs=args.runs, torch_frame=torch_frame, log=log)
-    print(json.dumps(doc, indent=2) if args.json else format_bench(doc))
+    sizes = [int(n) for n in args.scaling.split(",")] if args.scaling else [None]
+    docs = []
+    for n in sizes:
+        cloud = points if n is None else resample_points(points, n, seed=0)
+        torch_frame = None
+        if model is not None:
+            from pointocc_export.timing import torch_frame_timer
+
+            torch_frame = torch_frame_timer(model, cloud)
+        doc = bench(pipeline, cloud, runs=args.runs, torch_frame=torch_frame, log=log)
+        prepared = prepare_points(cloud, pipeline.config)
+        macs = stage_macs(pipeline.config, pipeline.model.manifest["backbone_macs"], prepared)
+        docs.append(with_throughput(doc, macs))
+    peak = None
+    if args.peak:
+        from pointocc_export.flops import matmul_peak
+
+        log(f"matrix-multiply peak ({args.threads or 'default'} threads) ...")
+        peak = matmul_peak(threads=args.threads)
+        for doc in docs:
+            with_throughput(doc, peak=peak)
+    if args.scaling:
+        out = {"scaling": docs, "matmul_peak_gflop_per_s": peak}
+        print(json.dumps(out, indent=2) if args.json else "\n\n".join(map(format_bench, docs)))
+    else:
+        print(json.dumps(docs[0], indent=2) if args.json else format_bench(docs[0]))
     return 0
 
 
@@ -157,7 +184,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .metrics import format_table, save_json
     from .model import load_checkpoint
 
-    model = load_checkpoint(args.checkpoint).eval()
+    if args.model:
+        from pointocc_runtime.pipeline import Pipeline
+
+        model = Pipeline.from_dir(args.model)
+    else:
+        model = load_checkpoint(args.checkpoint).eval()
     source = open_source(args.data, model.config, "val")
     log = (lambda s: print(s, file=sys.stderr)) if args.json else print
     result = evaluate(model, source, log=log)
@@ -210,13 +242,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_demo)
 
-    p = sub.add_parser("export", help="export the three ONNX graphs into a model directory")
+    p = sub.add_parser("export", help="export the ONNX graphs into a model directory")
     p.add_argument("--config", required=True, help=f"preset name ({names})")
     p.add_argument("--checkpoint", default=None, help="weights (default: fresh, with a warning)")
     p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
     p.add_argument("--opset", type=int, default=18, help="ai.onnx opset, 18 (default) to 20")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="queries per head call")
-    p.add_argument("--static-head", action="store_true", help="head with a fixed query count")
+    p.add_argument(
+        "--grid-chunk", type=int, default=DEFAULT_GRID_CHUNK,
+        help="occupancy-grid columns per grid_head call",
+    )  # fmt: skip
+    p.add_argument(
+        "--static-head", action="store_true", help="heads with a fixed query / column count"
+    )
+    p.add_argument(
+        "--precision", default="fp32", choices=["fp32", "int8"],
+        help="fp32: exact (default); int8: the backbone's matmuls in int8 (faster, approximate)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of fresh weights")
     p.set_defaults(func=_cmd_export)
 
@@ -246,6 +288,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torch", action="store_true", help="time PyTorch eager alternately")
     p.add_argument("--checkpoint", default=None, help="weights for --torch")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument(
+        "--peak", action="store_true",
+        help="also measure a 4096^3 matrix multiply (onnxruntime / torch fp32, torch bf16)",
+    )  # fmt: skip
+    p.add_argument(
+        "--scaling", default=None, metavar="N,N,...",
+        help="repeat at these point counts (the cloud subsampled or jittered-duplicated)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 
@@ -274,8 +324,10 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("eval", help="metrics of a checkpoint on a data source")
-    p.add_argument("--checkpoint", required=True)
+    p = sub.add_parser("eval", help="metrics of a checkpoint or model directory on a data source")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", help="a PyTorch checkpoint (`pointocc train`)")
+    which.add_argument("--model", help="an exported model directory (its ONNX pipeline)")
     p.add_argument("--data", required=True, help=f"evaluation source: {sources}")
     p.add_argument("--save", default=None, help="write the full result as JSON here")
     p.add_argument("--json", action="store_true")

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from pointocc_runtime.config import NUSCENES16_CLASSES
-from pointocc_runtime.pipeline import labels_from_logits
+from pointocc_runtime.pipeline import Pipeline, labels_from_logits
 from pointocc_runtime.preprocess import prepare_points
 
 from .metrics import ConfusionMatrix, lidarseg_metrics, openoccupancy_metrics, point_metrics
@@ -33,17 +33,27 @@ def predict(model: PointOcc, points: np.ndarray) -> np.ndarray:
         return occupancy_labels(coarse.cpu(), config.occ_coarse_ratio).numpy()
 
 
+def pipeline_predict(pipeline: Pipeline, points: np.ndarray) -> np.ndarray:
+    """The same labels from an exported model directory's ONNX pipeline."""
+    if pipeline.config.task == "seg":
+        return pipeline.segment(points)
+    return pipeline.occupancy(points)
+
+
 def evaluate(
-    model: PointOcc, source: Sequence, log: Callable[[str], None] = lambda s: None
+    model: PointOcc | Pipeline, source: Sequence, log: Callable[[str], None] = lambda s: None
 ) -> dict[str, Any]:
-    """Metrics of the model on every frame of a source (see `pointocc.metrics`)."""
+    """Metrics of the model (PyTorch, or an exported ONNX pipeline) on every frame of a source
+    (see `pointocc.metrics`)."""
     config = model.config
-    was_training = model.training
-    model.eval()
+    onnx = isinstance(model, Pipeline)
+    was_training = False if onnx else model.training
+    if not onnx:
+        model.eval()
     cm = ConfusionMatrix(config.num_classes)
     for i in range(len(source)):
         frame = source[i]
-        pred = predict(model, frame.points)
+        pred = pipeline_predict(model, frame.points) if onnx else predict(model, frame.points)
         if config.task == "seg":
             if frame.point_labels is None:
                 raise ValueError(f"frame {frame.name} has no point labels to evaluate against")
@@ -53,7 +63,8 @@ def evaluate(
                 raise ValueError(f"frame {frame.name} has no occupancy labels to evaluate against")
             cm.update(pred, frame.occupancy, mask=frame.occupancy != 255)
         log(f"  eval {i + 1}/{len(source)}")
-    model.train(was_training)
+    if not onnx:
+        model.train(was_training)
     if config.task == "occ":
         return openoccupancy_metrics(cm)
     if tuple(config.class_names) == NUSCENES16_CLASSES:

@@ -75,17 +75,60 @@ def bench(
     return doc
 
 
+def resample_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """The cloud at n points: a random subset, or all points plus copies jittered by up to 5 cm
+    (so that no two points coincide), for scaling measurements."""
+    if n < 2:
+        raise ValueError(f"--scaling point counts must be at least 2, got {n}")
+    rng = np.random.default_rng(seed)
+    if n <= len(points):
+        return points[np.sort(rng.choice(len(points), n, replace=False))]
+    extra = points[rng.integers(0, len(points), n - len(points))].copy()
+    extra[:, :3] += rng.uniform(-0.05, 0.05, (len(extra), 3)).astype(points.dtype)
+    return np.concatenate([points, extra])
+
+
+def with_throughput(doc: dict, macs: dict | None = None, peak: dict | None = None) -> dict:
+    """Add per-stage MACs and achieved GFLOP/s (2 FLOP per MAC over the stage's median time),
+    and their fraction of the measured onnxruntime fp32 matmul peak."""
+    if macs is not None:
+        doc["macs"] = macs
+        doc["gflop_per_s"] = {
+            s: 2 * m / (doc["stages"][s]["p50_ms"] / 1e3) / 1e9
+            for s, m in macs.items()
+            if s in doc["stages"]
+        }
+    if peak is not None:
+        doc["matmul_peak_gflop_per_s"] = peak
+        doc["fraction_of_peak"] = {
+            s: v / peak["onnxruntime_fp32"] for s, v in doc.get("gflop_per_s", {}).items()
+        }
+    return doc
+
+
 def format_bench(doc: dict) -> str:
     lines = [
         f"{doc['points']:,} points, {doc['runs']} runs",
         f"{'stage':<12} {'p50 ms':>10} {'p90 ms':>10}",
     ]
+    rate = doc.get("gflop_per_s", {})
     for s, v in doc["stages"].items():
-        lines.append(f"{s:<12} {v['p50_ms']:>10.1f} {v['p90_ms']:>10.1f}")
+        line = f"{s:<12} {v['p50_ms']:>10.1f} {v['p90_ms']:>10.1f}"
+        if s in rate:
+            line += f"   {2 * doc['macs'][s] / 1e9:8.1f} GFLOP  {rate[s]:7.1f} GFLOP/s"
+            if "fraction_of_peak" in doc:
+                line += f"  ({doc['fraction_of_peak'][s] * 100:.0f}% of peak)"
+        lines.append(line)
     lines.append(f"{'total':<12} {doc['total_ms']['p50']:>10.1f} {doc['total_ms']['p90']:>10.1f}")
     if "torch_total_ms" in doc:
         t = doc["torch_total_ms"]
         lines.append(f"{'torch eager':<12} {t['p50']:>10.1f} {t['p90']:>10.1f}")
         lines.append(f"speed-up vs torch (median): {doc['speedup_vs_torch']:.2f}x")
+    if "matmul_peak_gflop_per_s" in doc:
+        peak = doc["matmul_peak_gflop_per_s"]
+        lines.append(
+            "4096^3 matmul: "
+            + ", ".join(f"{k.replace('_', ' ')} {v:.0f} GFLOP/s" for k, v in peak.items())
+        )
     lines.append(f"peak RSS {doc['peak_rss_mb']:.0f} MB")
     return "\n".join(lines)

@@ -3,22 +3,30 @@ and output, and which axes are dynamic. The exporter builds its dummy inputs and
 from it, checks what it wrote against it, records it in the manifest; the runtime checks the
 sessions it opens against it, and the tests use it too.
 
-Graphs:
-    projector  features [N, 10] f32, {hw,wd,dh}_slot [N] i64, {hw,wd,dh}_cells [M_p] i64
-               -> hw [1, C, rho, phi], wd [1, C, phi, z], dh [1, C, z, rho]      (N, M_p dynamic)
-    backbone   hw, wd, dh -> tpv_hw [1, F, rho, phi], tpv_wd [1, F, phi, z], tpv_dh [1, F, z, rho]
-               (static: the planes are upsampled to the partition inside)
-    head       tpv_hw, tpv_wd, tpv_dh, queries [Q, 3] f32 -> logits [Q, classes]
+Graphs (R_p = rows of plane p after the neck, U/2 * V/2; H = the head's hidden width):
+    projector  features [N, 10] f32; per plane {p}_level1..{p}_level8 [T_pl, 4] i64 (the pooling
+               tree), {p}_rows [M_p, K] i64, {p}_cells [M_p] i64
+               -> hw [1, C, rho, phi], wd [1, C, phi, z], dh [1, C, z, rho]      (N, T, M dynamic)
+    backbone   hw, wd, dh -> tpv_hw [R_hw, H], tpv_wd [R_wd, H], tpv_dh [R_dh, H], and for
+               occupancy models grid_table [phi + rho, Z * H]                     (static)
+    head       tpv_*, {p}_index [Q, T_p] i64, {p}_weight [Q, T_p] f32 -> logits [Q, classes]
                (Q dynamic, or fixed to the query chunk in the static variant)
+    grid_head  occupancy models only: tpv_hw, grid_table, hw_index / hw_weight [G, 9],
+               side_index / side_weight [G, 4] (G columns of the coarse grid)
+               -> logits [G, Z, classes]     (G dynamic, or fixed in the static variant)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .config import PLANES, PointOccConfig
+from .config import PLANE_AXES, PLANES, PointOccConfig
+from .pooling import ARITY, POOL_DEPTH
+from .sampling import tap_count
 
-GRAPHS = ("projector", "backbone", "head")
+#: Every graph a model directory can hold; occupancy models have all four, segmentation models
+#: no grid_head (`graph_names`).
+GRAPHS = ("projector", "backbone", "head", "grid_head")
 FILES = {g: f"{g}.onnx" for g in GRAPHS}
 
 Shape = tuple[int | str, ...]
@@ -26,6 +34,9 @@ Shape = tuple[int | str, ...]
 #: Queries per head call, in PyTorch and in the runtime: bounds the head's peak memory (about
 #: 1.5 KB a query at the paper's widths) without making the per-call overhead visible.
 DEFAULT_CHUNK = 65_536
+#: Columns of the coarse occupancy grid per grid_head call (x Z queries; 1,280 for
+#: OpenOccupancy): the call's temporaries (about 5 x G x Z x H floats) stay in cache.
+DEFAULT_GRID_CHUNK = 64
 
 
 @dataclass(frozen=True)
@@ -78,31 +89,71 @@ class GraphContract:
         }
 
 
-def contracts(config: PointOccConfig, static_chunk: int | None = None) -> dict[str, GraphContract]:
-    """The three graph contracts of a config.
+def graph_names(config: PointOccConfig) -> tuple[str, ...]:
+    return GRAPHS if config.task == "occ" else GRAPHS[:3]
+
+
+def contracts(
+    config: PointOccConfig, static_chunk: int | None = None, static_grid_chunk: int | None = None
+) -> dict[str, GraphContract]:
+    """The graph contracts of a config.
 
     Args:
         config: the model config.
         static_chunk: if given, the head takes exactly this many queries per call (the static
             variant; the runtime pads the last chunk); else Q is dynamic.
+        static_grid_chunk: the same for the grid head's columns.
     """
-    c, f = config.point_channels, config.neck_channels
+    c, hidden, k = config.point_channels, config.head_hidden, config.groups
     plane = {p: config.plane_shape(p) for p in PLANES}
     proj_in = [TensorSpec("features", "float32", ("N", 10))]
     for p in PLANES:
         proj_in += [
-            TensorSpec(f"{p}_slot", "int64", ("N",)),
+            TensorSpec(f"{p}_level{i}", "int64", (f"T_{p}{i}", ARITY))
+            for i in range(1, POOL_DEPTH + 1)
+        ]
+        proj_in += [
+            TensorSpec(f"{p}_rows", "int64", (f"M_{p}", k)),
             TensorSpec(f"{p}_cells", "int64", (f"M_{p}",)),
         ]
     planes = tuple(TensorSpec(p, "float32", (1, c, *plane[p])) for p in PLANES)
-    tpv = tuple(TensorSpec(f"tpv_{p}", "float32", (1, f, *plane[p])) for p in PLANES)
+    tpv = tuple(
+        TensorSpec(f"tpv_{p}", "float32", (config.tpv_shape(p)[0] * config.tpv_shape(p)[1], hidden))
+        for p in PLANES
+    )
     q: int | str = static_chunk if static_chunk else "Q"
-    return {
+    taps = []
+    for p in PLANES:
+        a, b, _ = PLANE_AXES[p]
+        t = tap_count(config.grid_size[a]) * tap_count(config.grid_size[b])
+        taps += [
+            TensorSpec(f"{p}_index", "int64", (q, t)),
+            TensorSpec(f"{p}_weight", "float32", (q, t)),
+        ]
+    n_rho, n_phi, _ = config.grid_size
+    z = config.occ_coarse_size[2]
+    grid = (TensorSpec("grid_table", "float32", (n_phi + n_rho, z * hidden)),)
+    occ = config.task == "occ"
+    out = {
         "projector": GraphContract("projector", tuple(proj_in), planes),
-        "backbone": GraphContract("backbone", planes, tpv),
+        "backbone": GraphContract("backbone", planes, tpv + (grid if occ else ())),
         "head": GraphContract(
             "head",
-            tpv + (TensorSpec("queries", "float32", (q, 3)),),
+            tpv + tuple(taps),
             (TensorSpec("logits", "float32", (q, config.num_classes)),),
         ),
     }
+    if occ:
+        g: int | str = static_grid_chunk if static_grid_chunk else "G"
+        columns = []
+        for name, t in (("hw", tap_count(n_rho) * tap_count(n_phi)), ("side", 4)):
+            columns += [
+                TensorSpec(f"{name}_index", "int64", (g, t)),
+                TensorSpec(f"{name}_weight", "float32", (g, t)),
+            ]
+        out["grid_head"] = GraphContract(
+            "grid_head",
+            (tpv[0], *grid, *columns),
+            (TensorSpec("logits", "float32", (g, z, config.num_classes)),),
+        )
+    return out

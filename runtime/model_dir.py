@@ -1,4 +1,5 @@
-"""The model directory: projector.onnx, backbone.onnx, head.onnx and manifest.json.
+"""The model directory: projector.onnx, backbone.onnx, head.onnx, grid_head.onnx (occupancy
+models) and manifest.json.
 
 manifest.json holds the format version, the toolkit version, the full config, the opset, every
 graph's contract (names, dtypes, shapes) and sha256, the class names and colours, the query chunk,
@@ -15,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from .config import PointOccConfig
-from .contract import GRAPHS, GraphContract, TensorSpec
+from .contract import GraphContract, TensorSpec, graph_names
 
 MANIFEST = "manifest.json"
 FORMAT = "pointocc-model"
 #: Bumped whenever a graph's contract or the manifest layout changes incompatibly.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 class ModelDirError(ValueError):
@@ -45,6 +46,15 @@ class ModelDir:
     @property
     def query_chunk(self) -> int:
         return int(self.manifest["query_chunk"])
+
+    @property
+    def precision(self) -> str:
+        """ "fp32" (exact) or a reduced precision (`pointocc export --precision`)."""
+        return str(self.manifest.get("precision", "fp32"))
+
+    @property
+    def grid_chunk(self) -> int:
+        return int(self.manifest["grid_chunk"])
 
     @property
     def static_head(self) -> bool:
@@ -85,7 +95,7 @@ def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
         )
     config = PointOccConfig.from_dict(manifest["config"])
     contracts = {}
-    for name in GRAPHS:
+    for name in graph_names(config):
         entry = manifest["graphs"][name]
         contracts[name] = GraphContract(
             name,

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from .config import PLANES, PointOccConfig
-from .contract import GraphContract
 from .model_dir import ModelDir, read_model_dir
-from .preprocess import PreparedPoints, occupancy_queries, prepare_points
+from .preprocess import PreparedPoints, prepare_points
+from .sampling import GridTables, grid_tables, point_tables
 from .session import GraphSession
 from .upsample import occupancy_argmax
 
@@ -30,11 +30,23 @@ def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
 
 
 def projector_feed(prepared: PreparedPoints) -> dict[str, np.ndarray]:
+    """The projector graph's inputs, in contract order."""
     feed = {"features": prepared.features}
     for p in PLANES:
-        feed[f"{p}_slot"] = prepared.slots[p].point_slot
-        feed[f"{p}_cells"] = prepared.slots[p].cells
+        slots = prepared.slots[p]
+        for i, level in enumerate(slots.tree.levels, start=1):
+            feed[f"{p}_level{i}"] = level
+        feed[f"{p}_rows"] = slots.tree.rows
+        feed[f"{p}_cells"] = slots.cells
     return feed
+
+
+def padded(tables: dict[str, np.ndarray], rows: int) -> dict[str, np.ndarray]:
+    """Tables of fewer than `rows` rows padded with copies of their first row (static graphs)."""
+    n = len(next(iter(tables.values())))
+    if n == rows:
+        return tables
+    return {k: np.concatenate([v, np.repeat(v[:1], rows - n, axis=0)]) for k, v in tables.items()}
 
 
 class Pipeline:
@@ -50,7 +62,7 @@ class Pipeline:
             for name, contract in model.contracts.items()
         }
         self.timings: dict[str, float] = {}
-        self._occ_queries: np.ndarray | None = None
+        self._grid: GridTables | None = None
 
     @classmethod
     def from_dir(
@@ -63,9 +75,9 @@ class Pipeline:
         """Open a model directory (hashes checked unless verify=False)."""
         return cls(read_model_dir(path, verify=verify), threads, providers)
 
-    @property
-    def head_contract(self) -> GraphContract:
-        return self.model.contracts["head"]
+    def _fixed(self, graph: str) -> int | None:
+        first = self.model.contracts[graph].inputs[3].shape[0]
+        return first if isinstance(first, int) else None
 
     # -- stages --------------------------------------------------------------------------------
 
@@ -78,37 +90,72 @@ class Pipeline:
     def prepare(self, points: np.ndarray) -> PreparedPoints:
         return self._timed("preprocess", lambda: prepare_points(points, self.config))
 
-    def tpv(self, prepared: PreparedPoints) -> list[np.ndarray]:
-        """Projector + backbone: the three upsampled TPV planes, (1, F, U, V) each."""
-        planes = self._timed(
-            "projector", lambda: self.sessions["projector"].run(projector_feed(prepared))
-        )
-        feed = dict(zip(PLANES, planes))
-        return self._timed("backbone", lambda: self.sessions["backbone"].run(feed))
+    def tpv(self, prepared: PreparedPoints) -> dict[str, np.ndarray]:
+        """Projector + backbone: the backbone's outputs by name (the hidden-wide TPV rows
+        tpv_{hw,wd,dh}, (R_p, H) each, and for occupancy models the grid tables)."""
+        feed = self._timed("preprocess", lambda: projector_feed(prepared))
+        planes = self._timed("projector", lambda: self.sessions["projector"].run(feed))
+        backbone = self.sessions["backbone"]
+        out = self._timed("backbone", lambda: backbone.run(dict(zip(PLANES, planes))))
+        return dict(zip(backbone.contract.output_names, out))
 
-    def query(self, tpv: list[np.ndarray], queries: np.ndarray, chunk: int | None = None):
+    def _feed(self, graph: str, tpv: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The backbone outputs a head graph takes."""
+        return {n: tpv[n] for n in self.model.contracts[graph].input_names if n in tpv}
+
+    def query(self, tpv: dict[str, np.ndarray], queries: np.ndarray, chunk: int | None = None):
         """Logits (Q, classes) for queries (Q, 3) in cell units, chunk by chunk.
 
         With a static head every call takes exactly its fixed Q: the last chunk is padded (with
         copies of its first query) and the padding's logits are dropped.
         """
         head = self.sessions["head"]
-        fixed = self.head_contract.inputs[-1].shape[0]
-        step = fixed if isinstance(fixed, int) else (chunk or self.model.query_chunk)
-        feed = {f"tpv_{p}": x for p, x in zip(PLANES, tpv)}
+        fixed = self._fixed("head")
+        step = fixed or chunk or self.model.query_chunk
+        feed = self._feed("head", tpv)
         out = np.empty((queries.shape[0], self.config.num_classes), np.float32)
 
         def run_all():
             for a in range(0, queries.shape[0], step):
-                q = queries[a : a + step]
-                n = q.shape[0]
-                if isinstance(fixed, int) and n < fixed:
-                    q = np.concatenate([q, np.repeat(q[:1], fixed - n, axis=0)])
-                feed["queries"] = np.ascontiguousarray(q, dtype=np.float32)
+                tables = point_tables(queries[a : a + step], self.config)
+                n = len(tables["hw_index"])
+                feed.update(padded(tables, fixed) if fixed else tables)
                 out[a : a + n] = head.run(feed)[0][:n]
             return out
 
         return self._timed("head", run_all)
+
+    @property
+    def grid(self) -> GridTables:
+        """The occupancy grid's sampling tables (computed on first use)."""
+        if self._grid is None:
+            self._grid = grid_tables(self.config)
+        return self._grid
+
+    def grid_logits(self, tpv: dict[str, np.ndarray], chunk: int | None = None) -> np.ndarray:
+        """Coarse occupancy logits (classes, X, Y, Z) from the grid head, column chunk by chunk."""
+        if "grid_head" not in self.sessions:
+            raise ValueError(f"{self.model.path} has no grid_head graph (a segmentation model)")
+        head = self.sessions["grid_head"]
+        fixed = self._fixed("grid_head")
+        step = fixed or chunk or self.model.grid_chunk
+        columns = self.grid.columns
+        total = self.grid.num_columns
+        nz, k = self.config.occ_coarse_size[2], self.config.num_classes
+        feed = self._feed("grid_head", tpv)
+        out = np.empty((total, nz, k), np.float32)
+
+        def run_all():
+            for a in range(0, total, step):
+                tables = {name: v[a : a + step] for name, v in columns.items()}
+                n = len(tables["hw_index"])
+                feed.update(padded(tables, fixed) if fixed else tables)
+                out[a : a + n] = head.run(feed)[0][:n]
+            return out
+
+        self._timed("head", run_all)
+        # (classes, X, Y, Z) as a view: the memory stays channel-last, as the upsampling wants it
+        return out.reshape(*self.config.occ_coarse_size, k).transpose(3, 0, 1, 2)
 
     # -- tasks ---------------------------------------------------------------------------------
 
@@ -123,17 +170,13 @@ class Pipeline:
     def occupancy_logits(self, points: np.ndarray) -> np.ndarray:
         """Coarse occupancy logits (classes, X/r, Y/r, Z/r), e.g. (17, 256, 256, 20)."""
         self.timings = {}
-        if self._occ_queries is None:
-            self._occ_queries = occupancy_queries(self.config)
-        tpv = self.tpv(self.prepare(points))
-        logits = self.query(tpv, self._occ_queries)  # (Q, classes)
-        return logits.T.reshape(self.config.num_classes, *self.config.occ_coarse_size)
+        return self.grid_logits(self.tpv(self.prepare(points)))
 
-    def occupancy(self, points: np.ndarray, return_coarse: bool = False, slab: int = 8):
+    def occupancy(self, points: np.ndarray, return_coarse: bool = False):
         """Occupancy labels uint8 (X, Y, Z), e.g. [512, 512, 40] with 0 = empty, streamed; and
         the coarse logits if asked."""
         if self.config.occ_coarse_ratio != 2:
             raise ValueError("the streamed upsampling supports occ_coarse_ratio = 2 only")
         coarse = self.occupancy_logits(points)
-        labels = self._timed("upsample", lambda: occupancy_argmax(coarse, slab))
+        labels = self._timed("upsample", lambda: occupancy_argmax(coarse))
         return (labels, coarse) if return_coarse else labels

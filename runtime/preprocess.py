@@ -13,16 +13,19 @@ Slot layout, per plane p with kept axes (a, b) of sizes (U, V) and pooled axis c
     point_slot  = rank(flat cell in cells) * K + group, or M * K for a dropped point   [N]
 so a buffer of M * K + 1 rows receives a scatter-max of the points, row M * K (the sink) is
 discarded, and rows reshape to (M, K * C) with the group-major channel order of the original
-(channel = g * C + c). The plane MLP then runs on the M occupied cells only.
+(channel = g * C + c). The plane MLP then runs on the M occupied cells only. The deployed
+projector does the same pooling by a tree of gathers built from point_slot (`pooling`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from .config import PLANE_AXES, PLANES, PointOccConfig
+from .pooling import PoolTree, pool_tree
 
 #: Points are clipped into [min, max - CLIP_EPS] before binning (the original's margin).
 CLIP_EPS = 1e-3
@@ -40,10 +43,17 @@ class PlaneSlots:
     Attributes:
         point_slot: int64 [N], each point's row in the (M * K + 1)-row pooling buffer.
         cells: int64 [M], the occupied flat plane cells, ascending.
+        groups: K.
+        tree: the same pooling as a tree of gathers (`pooling.pool_tree`), built on first use.
     """
 
     point_slot: np.ndarray
     cells: np.ndarray
+    groups: int
+
+    @cached_property
+    def tree(self) -> PoolTree:
+        return pool_tree(self.point_slot, len(self.cells), self.groups)
 
 
 @dataclass(frozen=True)
@@ -170,7 +180,7 @@ def plane_slots(cell: np.ndarray, plane: str, config: PointOccConfig) -> PlaneSl
     rank = np.cumsum(occupied, dtype=np.int64) - 1  # flat cell -> its row among the occupied
     point_slot = np.full(cell.shape[0], cells.shape[0] * k, dtype=np.int64)  # sink by default
     point_slot[grouped] = rank[flat[grouped]] * k + group[grouped]
-    return PlaneSlots(point_slot, cells)
+    return PlaneSlots(point_slot, cells, k)
 
 
 def occupancy_queries(config: PointOccConfig) -> np.ndarray:

@@ -35,6 +35,9 @@ PARITY_KEYS = {
     "outputs",
     "points",
     "passed",
+    "rewrite",
+    "end_to_end",
+    "precision",
 }
 BENCH_KEYS = {
     "stages",
@@ -43,6 +46,8 @@ BENCH_KEYS = {
     # added by the implementation on top of the documented keys:
     "points",
     "runs",
+    "macs",
+    "gflop_per_s",
 }
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -241,6 +246,9 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
     doc = run_json(capsys, argv)
     assert set(doc) == PARITY_KEYS
     assert set(doc["graphs"]) == {"projector", "backbone", "head"}
+    assert doc["precision"] == "fp32"
+    for name in ("rewrite", "end_to_end"):
+        assert doc[name]["max_rel"] <= 1e-4, name
     for name, graph in doc["graphs"].items():
         assert set(graph) == {"max_abs", "max_rel", "cosine"}, name
         assert 0 <= graph["max_rel"] <= 1e-4, name

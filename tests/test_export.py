@@ -6,36 +6,36 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
-import torch
 from onnx import helper
 
-from pointocc.model import projector_inputs
 from pointocc_export.checks import GraphCheckError, check_graph, lint_operators
 from pointocc_export.exporter import ExportError, export_model
-from pointocc_export.graphs import export_graph
 from pointocc_export.parity import MAX_REL, compare
 from pointocc_export.weights import build_model
-from pointocc_runtime.config import PointOccConfig, get_config
-from pointocc_runtime.contract import GRAPHS, contracts
+from pointocc_runtime.config import PLANES, PointOccConfig, get_config
+from pointocc_runtime.contract import contracts, graph_names
 from pointocc_runtime.model_dir import read_model_dir, sha256_file
 from pointocc_runtime.pipeline import Pipeline, projector_feed
 from pointocc_runtime.preprocess import prepare_points
+from pointocc_runtime.sampling import point_tables
 from pointocc_runtime.synthetic import toy_sweep
 
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
-def test_model_directory_holds_three_graphs_and_a_complete_manifest(exported, name):
+def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name):
     path, model = exported(name)
-    assert sorted(p.name for p in path.iterdir()) == [
-        "backbone.onnx", "head.onnx", "manifest.json", "projector.onnx",
-    ]  # fmt: skip
+    grid = ["grid_head.onnx"] if name == "nano-occ" else []
+    assert sorted(p.name for p in path.iterdir()) == sorted([
+        "backbone.onnx", "head.onnx", "manifest.json", "projector.onnx", *grid
+    ])  # fmt: skip
     manifest = json.loads((path / "manifest.json").read_text())
     assert PointOccConfig.from_dict(manifest["config"]) == model.config
     assert manifest["opset"] == 18
     assert manifest["classes"]["names"][1] == "barrier"
     assert len(manifest["classes"]["colours"]) == 17
     expected = contracts(model.config)
-    for g in GRAPHS:
+    assert manifest["parity"]["rewrite"]["max_rel"] <= MAX_REL
+    for g in graph_names(model.config):
         entry = manifest["graphs"][g]
         assert entry["sha256"] == sha256_file(path / entry["file"])
         assert {k: entry[k] for k in ("file", "inputs", "outputs")} == expected[g].to_dict()
@@ -55,26 +55,43 @@ def test_every_graph_passes_checker_lint_and_contract(exported, name):
         assert {o.domain for o in onx.opset_import} <= {"", "ai.onnx"}
         assert {n.domain for n in onx.graph.node} <= {"", "ai.onnx"}
     dynamic = {g: c.dynamic_axes for g, c in contracts(model.config).items()}
-    assert dynamic == {"projector": ("N", "M_hw", "M_wd", "M_dh"), "backbone": (), "head": ("Q",)}
+    levels = lambda p: tuple(f"T_{p}{i}" for i in range(1, 9))  # noqa: E731
+    assert dynamic["projector"] == (
+        "N", *levels("hw"), "M_hw", *levels("wd"), "M_wd", *levels("dh"), "M_dh"
+    )  # fmt: skip
+    assert dynamic["backbone"] == () and dynamic["head"] == ("Q",)
+    assert dynamic.get("grid_head", ("G",)) == ("G",)
 
 
-def test_projector_pools_with_scatter_elements_max():
-    """The projector's pooling is ScatterElements(max) (correct with several threads), never
-    ScatterND(max), whose onnxruntime CPU kernel races with duplicate indices."""
-    config = get_config("nano-seg")
-    model, _ = build_model(config, None, 0)
-    prepared = prepare_points(toy_sweep(3000), config)
-    onx = export_graph(
-        model.lidar_tokenizer, contracts(config)["projector"], projector_inputs(prepared), 18, {}
-    )
-    reductions = {
-        (n.op_type, helper.get_attribute_value(a).decode())
-        for n in onx.graph.node
-        for a in n.attribute
-        if a.name == "reduction"
-    }
-    assert ("ScatterElements", "max") in reductions
-    assert ("ScatterND", "max") not in reductions
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_deployed_graphs_use_no_reducing_scatter_and_no_grid_sample(exported, name):
+    """Pooling is a tree of gathers: no ScatterElements/ScatterND with a reduction (onnxruntime's
+    ScatterElements(max) is single-threaded, its ScatterND(max) races with duplicate indices);
+    the heads read the planes with Gather, not GridSample."""
+    path, model = exported(name)
+    for g in graph_names(model.config):
+        onx = onnx.load(str(path / f"{g}.onnx"), load_external_data=False)
+        ops = {n.op_type for n in onx.graph.node}
+        reductions = {
+            n.op_type
+            for n in onx.graph.node
+            for a in n.attribute
+            if a.name == "reduction" and helper.get_attribute_value(a).decode() != "none"
+        }
+        assert not reductions, (g, reductions)
+        assert "GridSample" not in ops and "Resize" not in ops or g == "backbone", (g, ops)
+
+
+def test_onnxruntime_fuses_the_backbone_gelu(exported):
+    """The deployed Swin's GELU is written in the operator order onnxruntime fuses into one Gelu
+    kernel; the fusion is what makes it fast, so losing it is a regression."""
+    path, model = exported("nano-seg")
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(path.parent / "backbone.optimized.onnx")
+    ort.InferenceSession(str(path / "backbone.onnx"), options, providers=["CPUExecutionProvider"])
+    ops = [n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node]
+    blocks = sum(model.config.depths)  # one FFN each, run on each of the three planes
+    assert "Erf" not in ops and ops.count("Gelu") == 3 * blocks
 
 
 def _one_node_model(op, inputs, outputs, opset, domain="", **attrs):
@@ -167,9 +184,9 @@ def test_static_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path
     static_dir = tmp_path / "static"
     export_model(model, static_dir, chunk=1000, static_head=True, weights=weights, log=print)
     static = Pipeline.from_dir(static_dir)
-    assert static.model.contracts["head"].inputs[-1].shape == (1000, 3)
+    assert static.model.contracts["head"].inputs[-1].shape == (1000, 9)
     onx = onnx.load(str(static_dir / "head.onnx"))
-    assert [d.dim_value for d in onx.graph.input[3].type.tensor_type.shape.dim] == [1000, 3]
+    assert [d.dim_value for d in onx.graph.input[3].type.tensor_type.shape.dim] == [1000, 9]
     points = toy_sweep(2500, seed=4)  # 2500 = 2 full chunks + a padded one
     a_labels, a_logits = static.segment(points, return_logits=True)
     b_labels, b_logits = Pipeline.from_dir(dynamic_dir).segment(points, return_logits=True)
@@ -183,39 +200,51 @@ def _reference_outputs(onx: onnx.ModelProto, feed: dict) -> list[np.ndarray]:
     return ReferenceEvaluator(onx).run(None, feed)
 
 
+def test_static_grid_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path):
+    dynamic_dir, model = exported("nano-occ")
+    _, weights = build_model(model.config, None, 0)
+    static_dir = tmp_path / "static"
+    # 128 x 128 = 16384 columns = 5 chunks of 3000 + a padded one
+    export_model(model, static_dir, grid_chunk=3000, static_head=True, weights=weights, log=print)
+    static = Pipeline.from_dir(static_dir)
+    assert static.model.contracts["grid_head"].inputs[-1].shape == (3000, 4)
+    points = toy_sweep(4000, seed=5)
+    a_labels, a_logits = static.occupancy(points, return_coarse=True)
+    b_labels, b_logits = Pipeline.from_dir(dynamic_dir).occupancy(points, return_coarse=True)
+    assert np.array_equal(a_labels, b_labels)
+    assert compare(a_logits, b_logits)["max_rel"] < 1e-6
+
+
+def _reference_outputs(onx: onnx.ModelProto, feed: dict) -> list[np.ndarray]:
+    from onnx.reference import ReferenceEvaluator
+
+    return ReferenceEvaluator(onx).run(None, feed)
+
+
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, name):
-    """onnx.reference is a third, independent implementation of the operators. Its GridSample
-    only knows the opset-20 mode names, so the head is checked on an opset-20 export of the same
-    module (the opset-18 and opset-20 heads are compared in onnxruntime too)."""
+    """onnx.reference is a third, independent implementation of the operators."""
     path, model = exported(name)
     config = model.config
     prepared = prepare_points(toy_sweep(1500, seed=2), config)
     pipe = Pipeline.from_dir(path)
     feeds = {"projector": projector_feed(prepared)}
     planes = pipe.sessions["projector"].run(feeds["projector"])
-    feeds["backbone"] = dict(zip(("hw", "wd", "dh"), planes))
-    tpv = pipe.sessions["backbone"].run(feeds["backbone"])
-    queries = prepared.queries[:300]
-    feeds["head"] = {**dict(zip(("tpv_hw", "tpv_wd", "tpv_dh"), tpv)), "queries": queries}
-    head20 = export_graph(
-        model.tpv_aggregator,
-        contracts(config)["head"],
-        [torch.from_numpy(x) for x in tpv] + [torch.from_numpy(queries)],
-        20,
-        {},
-    )
-    head20_ort = ort.InferenceSession(head20.SerializeToString()).run(None, feeds["head"])[0]
-    head18_ort = pipe.sessions["head"].run(feeds["head"])[0]
-    assert compare(head20_ort, head18_ort)["max_abs"] == 0.0
-    graphs = {
-        "projector": onnx.load(str(path / "projector.onnx")),
-        "backbone": onnx.load(str(path / "backbone.onnx")),
-        "head": head20,
+    feeds["backbone"] = dict(zip(PLANES, planes))
+    rows = dict(zip(pipe.sessions["backbone"].contract.output_names,
+                    pipe.sessions["backbone"].run(feeds["backbone"])))  # fmt: skip
+    feeds["head"] = {
+        **{f"tpv_{p}": rows[f"tpv_{p}"] for p in PLANES},
+        **point_tables(prepared.queries[:300], config),
     }
-    ort_out = {"projector": planes, "backbone": tpv, "head": [head18_ort]}
-    for g, onx in graphs.items():
-        ref = _reference_outputs(onx, feeds[g])
-        for a, b in zip(ref, ort_out[g]):
+    if config.task == "occ":
+        columns = {k: v[:50] for k, v in pipe.grid.columns.items()}
+        feeds["grid_head"] = {
+            "tpv_hw": rows["tpv_hw"], "grid_table": rows["grid_table"], **columns,
+        }  # fmt: skip
+    for g in graph_names(config):
+        onx = onnx.load(str(path / f"{g}.onnx"))
+        ours = pipe.sessions[g].run(feeds[g])
+        for a, b in zip(_reference_outputs(onx, feeds[g]), ours):
             stats = compare(np.asarray(a), b)
             assert stats["max_rel"] < 1e-5, (g, stats)

@@ -1,12 +1,13 @@
 """PointOcc: projector -> shared Swin-T + FPN on each plane -> TPV head.
 
-The model is three modules, and each is exactly one deployment graph (`PointOcc.graphs`):
+The faithful model is three modules (trained, and the reference of every parity check):
     projector  Projector   (features, slots)        -> hw (1, C, rho, phi), wd (1, C, phi, z),
                                                        dh (1, C, z, rho)
     backbone   TPVEncoder  (hw, wd, dh)             -> the TPV planes, upsampled x2 to the
                                                        partition: (1, F, rho, phi), ...
     head       TPVHead     (hw, wd, dh, queries)    -> logits (Q, num_classes)
-PyTorch inference runs these same modules, chunking the queries like the runtime does. Top-level
+The deployment graphs are exported from their exact rewrites (`deploy`, `PointOcc.graphs`),
+which share or derive from these modules' weights. Top-level
 attribute names are the original's (lidar_tokenizer, lidar_backbone, lidar_neck, tpv_aggregator), so
 its checkpoints load with strict=True.
 """
@@ -26,6 +27,7 @@ from pointocc_runtime.config import PLANES, PointOccConfig
 from pointocc_runtime.contract import DEFAULT_CHUNK
 from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
 
+from .deploy import DeployEncoder, DeployProjector, GridHead, PointHead
 from .head import TPVHead, upsample_tpv
 from .neck import FPN
 from .projector import Projector
@@ -68,9 +70,16 @@ class PointOcc(nn.Module):
         self.tpv_aggregator = TPVHead(config)
 
     def graphs(self) -> dict[str, nn.Module]:
-        """The three deployment graphs as modules sharing this model's parameters."""
-        encoder = TPVEncoder(self.config, self.lidar_backbone, self.lidar_neck)
-        return {"projector": self.lidar_tokenizer, "backbone": encoder, "head": self.tpv_aggregator}
+        """The deployment graphs' modules (`deploy`), built from this model's current weights."""
+        head = self.tpv_aggregator
+        out = {
+            "projector": DeployProjector(self.lidar_tokenizer),
+            "backbone": DeployEncoder(self.config, self.lidar_backbone, self.lidar_neck, head),
+            "head": PointHead(head),
+        }
+        if self.config.task == "occ":
+            out["grid_head"] = GridHead(self.config, head)
+        return out
 
     # -- the three stages ----------------------------------------------------------------------
 
@@ -80,7 +89,7 @@ class PointOcc(nn.Module):
 
     def encode(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Planes -> TPV planes upsampled to the partition (the backbone graph)."""
-        return self.graphs()["backbone"](hw, wd, dh)
+        return TPVEncoder(self.config, self.lidar_backbone, self.lidar_neck)(hw, wd, dh)
 
     def head(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
         """Upsampled TPV planes + queries (Q, 3) -> logits (Q, num_classes) (the head graph)."""

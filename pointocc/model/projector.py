@@ -142,13 +142,17 @@ class Projector(nn.Module):
 
     def _plane(self, f: Tensor, plane: str, point_slot: Tensor, cells: Tensor) -> Tensor:
         cfg = self.config
-        u, v = cfg.plane_shape(plane)
-        c, k = cfg.point_channels, cfg.groups
         zero_floor = cfg.pool_zero_floor[PLANES.index(plane)]
+        grouped = group_max(f, point_slot, cells.shape[0], cfg.groups, zero_floor)  # (M, K*C)
+        return self.dense_plane(plane, grouped, cells)
+
+    def dense_plane(self, plane: str, grouped: Tensor, cells: Tensor) -> Tensor:
+        """Pooled slots (M, K*C) of the occupied cells (M,) -> the plane (1, C, U, V)."""
+        u, v = self.config.plane_shape(plane)
         mlp = self.plane_mlp(plane)
-        grouped = group_max(f, point_slot, cells.shape[0], k, zero_floor)  # (M, K*C)
         occupied = mlp(grouped)  # (M, C)
-        empty = mlp(f.new_zeros(1, k * c))  # (1, C): every empty cell's output
+        empty = mlp(grouped.new_zeros(1, grouped.shape[1]))  # (1, C): every empty cell's output
+        c = occupied.shape[1]
         plane_cells = empty.expand(u * v, c).index_put((cells,), occupied)  # (U*V, C)
         return plane_cells.t().reshape(1, c, u, v)  # (1, C, U, V)
 

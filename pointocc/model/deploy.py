@@ -1,0 +1,288 @@
+"""The deployed form of the backbone and head: the faithful model rewritten exactly for inference.
+
+These modules are what the backbone, head and grid_head graphs are exported from. They hold
+weights derived from a trained `PointOcc` and give its logits up to float rounding:
+
+- The head's first Linear (F -> hidden) moves onto the planes after the neck, before any
+  upsampling: x2 bilinear upsampling and bilinear border sampling are linear maps whose weights
+  sum to 1 per query, so Linear(sample(plane)) = sample(Linear(plane)), the bias added once.
+  The backbone graph therefore outputs hidden-wide planes at the neck's resolution as rows
+  (cells x hidden), 4x fewer pixels than the partition and no upsampling at all.
+- Upsampling and sampling compose into at most 3 taps per axis (`pointocc_runtime.sampling`);
+  the head reads the planes with Gather and a weighted sum.
+- No activation separates the decoder's second Linear from the classifier: they fold into one
+  hidden -> classes Linear.
+- Softplus is written relu(x) - log(sigmoid(|x|)) (= max(x, 0) + log(1 + exp(-|x|))), which
+  lowers to vectorised onnxruntime kernels; the faithful head's softplus has torch's threshold
+  20, beyond which the two differ by under 2e-9.
+- In the Swin backbone (a copy; the trained modules are untouched), GELU is written
+  x * (1 + erf(x / sqrt 2)) * 0.5, the form onnxruntime fuses into one vectorised Gelu kernel
+  (torch's own gelu exports as five elementwise operators that it does not fuse, 10x slower), and
+  the attention's qkv Linear is split into q, k and v Linears with the 1/sqrt(d) scale folded into
+  q's weights: no Split of the qkv tensor, no scaling pass.
+- The projector pools by a tree of duplicate-free gathers and maxima instead of a scatter-max
+  (`pointocc_runtime.pooling`): the same maxima, bitwise, on every onnxruntime thread count.
+- For the fixed occupancy grid (`GridHead`) the query grid is separable: the HW sample is
+  shared by all heights of a column, and WD / DH are resampled to the grid's heights and
+  upsampled along phi / rho once per frame (in the backbone graph), leaving 2 taps per query on
+  each.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pointocc_runtime.config import PLANES, PointOccConfig
+from pointocc_runtime.sampling import grid_tables
+
+from .head import TPVHead
+from .neck import FPN
+from .projector import Projector
+from .swin import FFN, Swin, WindowMSA
+
+
+def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
+    """Weighted sum of gathered rows: rows (R, ...), index / weight (Q, T) -> (Q, ...)."""
+    gathered = rows[index]  # (Q, T, ...)
+    w = weight.reshape(*weight.shape, *([1] * (rows.dim() - 1)))
+    return (gathered * w).sum(1)
+
+
+def softplus(x: Tensor) -> Tensor:
+    """log(1 + exp(x)), stable for all x."""
+    return torch.relu(x) - torch.log(torch.sigmoid(x.abs()))
+
+
+class FoldedDecoder(nn.Module):
+    """softplus(h) -> logits, the decoder's second Linear and the classifier folded into one."""
+
+    def __init__(self, head: TPVHead):
+        super().__init__()
+        lin2, cls = head.decoder[2], head.classifier
+        w2, b2 = lin2.weight.detach().double(), lin2.bias.detach().double()
+        wc, bc = cls.weight.detach().double(), cls.bias.detach().double()
+        self.register_buffer("weight", (wc @ w2).float())  # (classes, hidden)
+        self.register_buffer("bias", (wc @ b2 + bc).float())  # (classes,)
+
+    def forward(self, h: Tensor) -> Tensor:
+        """(..., hidden) pre-activations -> (..., classes) logits."""
+        return F.linear(softplus(h), self.weight, self.bias)
+
+
+class ErfGELU(nn.Module):
+    """Exact (erf) GELU in the operator order onnxruntime's Gelu fusion recognises."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x * (1.0 + torch.erf(x / math.sqrt(2.0)))) * 0.5
+
+
+class SplitWindowMSA(nn.Module):
+    """`swin.WindowMSA` with separate q, k, v Linears (scale folded into q) and its relative
+    position bias gathered once, as a (1, heads, N, N) constant."""
+
+    def __init__(self, msa: WindowMSA):
+        super().__init__()
+        dims = msa.proj.in_features
+        w, b = msa.qkv.weight.detach(), msa.qkv.bias.detach()
+        self.q, self.k, self.v = (nn.Linear(dims, dims) for _ in range(3))
+        with torch.no_grad():
+            for i, lin in enumerate((self.q, self.k, self.v)):
+                scale = msa.scale if i == 0 else 1.0
+                lin.weight.copy_(w[i * dims : (i + 1) * dims] * scale)
+                lin.bias.copy_(b[i * dims : (i + 1) * dims] * scale)
+        self.proj = msa.proj
+        self.heads = msa.heads
+        n = msa.window**2
+        table = msa.relative_position_bias_table.detach()
+        bias = table[msa.relative_position_index.reshape(-1)].reshape(n, n, -1)
+        self.register_buffer("bias", bias.permute(2, 0, 1).unsqueeze(0).contiguous())
+
+    def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
+        """x (B * nW, N, C), mask (nW, N, N) or None -> (B * nW, N, C)."""
+        bw, n, c = x.shape
+        split = (bw, n, self.heads, c // self.heads)
+        q = self.q(x).reshape(split).transpose(1, 2)  # (B*nW, heads, N, head_dim)
+        k = self.k(x).reshape(split).permute(0, 2, 3, 1)  # (B*nW, heads, head_dim, N)
+        v = self.v(x).reshape(split).transpose(1, 2)
+        attn = q @ k + self.bias  # (B*nW, heads, N, N)
+        if mask is not None:
+            nw = mask.shape[0]
+            attn = attn.reshape(bw // nw, nw, self.heads, n, n) + mask.unsqueeze(1).unsqueeze(0)
+            attn = attn.reshape(bw, self.heads, n, n)
+        out = (attn.softmax(dim=-1) @ v).transpose(1, 2).reshape(bw, n, c)
+        return self.proj(out)
+
+
+class MatMulLinear(nn.Module):
+    """nn.Linear with its weight stored transposed, (in, out): exported as MatMul on an
+    initializer (a Linear on 3-D input exports as MatMul(x, Transpose(W)), which leaves the
+    weight behind a Transpose node for every consumer that does not fold it, quantisers
+    included)."""
+
+    def __init__(self, linear: nn.Linear):
+        super().__init__()
+        self.register_buffer("weight_t", linear.weight.detach().t().contiguous())
+        bias = linear.bias
+        self.register_buffer("bias", None if bias is None else bias.detach().clone())
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = x @ self.weight_t
+        return y if self.bias is None else y + self.bias
+
+
+def deploy_swin(backbone: Swin) -> Swin:
+    """A copy of the backbone with the deployment rewrites (same weights, same outputs)."""
+    out = copy.deepcopy(backbone).eval()
+    for module in list(out.modules()):
+        if isinstance(module, FFN):
+            module.layers[0][1] = ErfGELU()
+        for name, child in module.named_children():
+            if isinstance(child, WindowMSA):
+                setattr(module, name, SplitWindowMSA(child))
+    for module in list(out.modules()):
+        for name, child in module.named_children():
+            if isinstance(child, nn.Linear):
+                setattr(module, name, MatMulLinear(child))
+    return out
+
+
+class DeployProjector(nn.Module):
+    """The projector graph: the faithful projector's MLPs around tree pooling."""
+
+    def __init__(self, projector: Projector):
+        super().__init__()
+        self.config = projector.config
+        self.projector = projector
+
+    def forward(self, features: Tensor, *planes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Features (N, 10) + per plane: POOL_DEPTH tree levels (T_l, ARITY), rows (M, K),
+        cells (M,) -> hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho)."""
+        cfg = self.config
+        f = self.projector.point_mlp(features)  # (N, C)
+        per_plane = len(planes) // len(PLANES)
+        out = []
+        for i, p in enumerate(PLANES):
+            *levels, rows, cells = planes[i * per_plane : (i + 1) * per_plane]
+            x, pooled = f, []
+            for level in levels:
+                x = x[level].amax(1)  # (T_l, C)
+                pooled.append(x)
+            table = torch.cat(pooled + [f.new_zeros(1, f.shape[1])])  # (sum T_l + 1, C)
+            grouped = table[rows].flatten(1)  # (M, K * C), group-major
+            if cfg.pool_zero_floor[PLANES.index(p)]:
+                grouped = torch.relu(grouped)
+            out.append(self.projector.dense_plane(p, grouped, cells))
+        return tuple(out)
+
+
+class DeployEncoder(nn.Module):
+    """The backbone graph: Swin-T + FPN per plane, then the head's first Linear on the rows."""
+
+    def __init__(self, config: PointOccConfig, backbone: Swin, neck: FPN, head: TPVHead):
+        super().__init__()
+        self.config = config
+        self.backbone = deploy_swin(backbone)
+        self.neck = neck
+        lin1 = head.decoder[0]
+        self.register_buffer("weight", lin1.weight.detach().clone())  # (hidden, F)
+        self.register_buffer("bias", lin1.bias.detach().clone())  # (hidden,)
+
+        if config.task == "occ":
+            tables = grid_tables(config)
+            self.register_buffer("z_matrix", torch.from_numpy(tables.z_matrix))  # (Z, z/2)
+            self.register_buffer("up_phi", torch.from_numpy(tables.up_phi))  # (phi, phi/2)
+            self.register_buffer("up_rho", torch.from_numpy(tables.up_rho))  # (rho, rho/2)
+
+    def forward(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, ...]:
+        """Planes (1, C, U, V) -> hidden-wide TPV rows (U/2 * V/2, hidden) per plane, row-major
+        cells; the first Linear's bias is added to the HW rows only (it is sampled once).
+
+        Occupancy models add the grid head's per-frame table (phi + rho, Z * hidden): WD and DH
+        at the grid's Z heights, upsampled along phi and rho respectively, stacked.
+        """
+        out = []
+        for p, x in zip(PLANES, (hw, wd, dh)):
+            tpv = self.neck(self.backbone(x))  # (1, F, U/2, V/2)
+            rows = tpv[0].flatten(1).t()  # (U/2 * V/2, F)
+            out.append(F.linear(rows, self.weight, self.bias if p == "hw" else None))
+        if self.config.task != "occ":
+            return tuple(out)
+        rho, phi, z = (n // 2 for n in self.config.grid_size)
+        hidden = self.weight.shape[0]
+        wd_z = self.z_matrix @ out[1].reshape(phi, z, hidden)  # (phi/2, Z, hidden)
+        dh_z = (self.z_matrix @ out[2].reshape(z, rho * hidden)).reshape(-1, rho, hidden)
+        dh_z = dh_z.transpose(0, 1)  # (rho/2, Z, hidden)
+        grid_wd = self.up_phi @ wd_z.reshape(phi, -1)  # (phi, Z * hidden)
+        grid_dh = self.up_rho @ dh_z.reshape(rho, -1)  # (rho, Z * hidden)
+        return (*out, torch.cat([grid_wd, grid_dh]))
+
+
+class PointHead(nn.Module):
+    """The head graph: logits at arbitrary queries from their sampling tables."""
+
+    def __init__(self, head: TPVHead):
+        super().__init__()
+        self.decode = FoldedDecoder(head)
+
+    def forward(
+        self,
+        tpv_hw: Tensor,
+        tpv_wd: Tensor,
+        tpv_dh: Tensor,
+        hw_index: Tensor,
+        hw_weight: Tensor,
+        wd_index: Tensor,
+        wd_weight: Tensor,
+        dh_index: Tensor,
+        dh_weight: Tensor,
+    ) -> Tensor:
+        """TPV rows (R_p, hidden) + per-query taps (Q, T_p) -> logits (Q, classes)."""
+        h = tap_sum(tpv_hw, hw_index, hw_weight)
+        h = h + tap_sum(tpv_wd, wd_index, wd_weight)
+        h = h + tap_sum(tpv_dh, dh_index, dh_weight)  # (Q, hidden)
+        return self.decode(h)
+
+
+class GridHead(nn.Module):
+    """The grid_head graph: logits of whole columns of the coarse occupancy grid.
+
+    The column tables are inputs (`pointocc_runtime.sampling.grid_tables`, computed once per
+    model by the runtime); WD and DH come already at the grid's heights (`DeployEncoder`), so a
+    column reads 2 + 2 rows of (Z * hidden) from the grid table, and HW once (9 taps).
+    """
+
+    def __init__(self, config: PointOccConfig, head: TPVHead):
+        super().__init__()
+        self.config = config
+        self.decode = FoldedDecoder(head)
+
+    def forward(
+        self,
+        tpv_hw: Tensor,
+        grid_table: Tensor,
+        hw_index: Tensor,
+        hw_weight: Tensor,
+        side_index: Tensor,
+        side_weight: Tensor,
+    ) -> Tensor:
+        """HW rows + the per-frame grid table + taps of G columns -> logits (G, Z, classes)."""
+        g, hidden = hw_index.shape[0], tpv_hw.shape[1]
+        side = side_weight.unsqueeze(1) @ grid_table[side_index]  # (G, 1, Z * hidden)
+        h = side.reshape(g, -1, hidden) + tap_sum(tpv_hw, hw_index, hw_weight).unsqueeze(1)
+        return self.decode(h)  # (G, Z, classes)
+
+
+__all__ = [
+    "DeployEncoder",
+    "DeployProjector",
+    "FoldedDecoder",
+    "GridHead",
+    "PointHead",
+    "softplus",
+    "tap_sum",
+]

@@ -1,0 +1,180 @@
+"""Sampling tables of the deployed head: where each query reads the TPV planes, with what weight.
+
+The faithful head upsamples each plane x2 (bilinear, align_corners=False) and then samples it at
+the query (bilinear grid_sample, border padding, align_corners=False). Both steps are separable
+linear interpolations whose weights sum to 1, so along one axis of partition length n (neck
+output length m = n / 2) the two compose into at most 3 consecutive taps of the neck output:
+
+    sample x = clip(q - 0.5, 0, n - 1), taps u0 = floor(x), u1 = min(u0 + 1, n - 1)
+    upsample u -> s = max((u + 0.5) / 2 - 0.5, 0), taps l0 = floor(s), l1 = min(l0 + 1, m - 1)
+
+and a plane's sample is the outer product of its two axes' taps (at most 3 x 3). The tables are
+computed in float64 and depend only on the query positions and the partition: per frame for
+segmentation, once per model for the fixed occupancy grid, where the query grid is separable
+(rho and phi depend on the column (x, y) only, z on the height only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import PLANE_AXES, PLANES, PointOccConfig
+from .preprocess import occupancy_queries
+
+#: Taps per axis of the composed upsample + sample.
+AXIS_TAPS = 3
+
+
+def tap_count(n: int) -> int:
+    """Taps per query along an axis of partition length n."""
+    return min(AXIS_TAPS, n // 2)
+
+
+def axis_taps(q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Composed x2 upsampling + border sampling along one axis.
+
+    Args:
+        q: [Q] continuous query coordinates in partition cells (cell i spans [i, i + 1)).
+        n: partition length of the axis (even); the plane before upsampling has n // 2 cells.
+
+    Returns:
+        int64 [Q, T] neck-output indices (consecutive) and float32 [Q, T] weights summing to 1,
+        T = min(3, n // 2).
+    """
+    m = n // 2
+    taps = tap_count(n)
+    x = np.clip(np.asarray(q, np.float64) - 0.5, 0.0, n - 1)
+    u0 = np.floor(x).astype(np.int64)
+    frac = x - u0
+    sources, weights = [], []
+    for u, wu in ((u0, 1.0 - frac), (np.minimum(u0 + 1, n - 1), frac)):
+        s = np.maximum((u + 0.5) / 2.0 - 0.5, 0.0)
+        l0 = np.floor(s).astype(np.int64)
+        b = s - l0
+        sources += [l0, np.minimum(l0 + 1, m - 1)]
+        weights += [wu * (1.0 - b), wu * b]
+    src = np.stack(sources, 1)  # (Q, 4)
+    wsrc = np.stack(weights, 1)  # (Q, 4)
+    base = np.clip(src.min(1), 0, m - taps)  # (Q,)
+    index = base[:, None] + np.arange(taps)  # (Q, T)
+    weight = np.zeros(index.shape, np.float64)
+    rows = np.arange(len(base))
+    for k in range(src.shape[1]):
+        np.add.at(weight, (rows, src[:, k] - base), wsrc[:, k])
+    return index, weight.astype(np.float32)
+
+
+def plane_taps(qa: np.ndarray, qb: np.ndarray, na: int, nb: int) -> tuple[np.ndarray, np.ndarray]:
+    """Taps of a plane (axes a, b) at queries: flat indices a * (nb // 2) + b of the neck output.
+
+    Returns:
+        int64 [Q, Ta * Tb] and float32 [Q, Ta * Tb].
+    """
+    ia, wa = axis_taps(qa, na)
+    ib, wb = axis_taps(qb, nb)
+    index = ia[:, :, None] * (nb // 2) + ib[:, None, :]
+    weight = wa[:, :, None] * wb[:, None, :]
+    return index.reshape(len(ia), -1), weight.reshape(len(ia), -1)
+
+
+def point_tables(queries: np.ndarray, config: PointOccConfig) -> dict[str, np.ndarray]:
+    """Head inputs for arbitrary queries [Q, 3] (rho, phi, z) in cells:
+    {p}_index int64 [Q, T_p] and {p}_weight float32 [Q, T_p] for each plane."""
+    out = {}
+    for p in PLANES:
+        a, b, _ = PLANE_AXES[p]
+        index, weight = plane_taps(
+            queries[:, a], queries[:, b], config.grid_size[a], config.grid_size[b]
+        )
+        out[f"{p}_index"], out[f"{p}_weight"] = index, weight
+    return out
+
+
+def sample_taps(q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Border bilinear sampling alone along an axis of length n: int64 [Q, 2], float32 [Q, 2]."""
+    x = np.clip(np.asarray(q, np.float64) - 0.5, 0.0, n - 1)
+    u0 = np.floor(x).astype(np.int64)
+    frac = x - u0
+    index = np.stack([u0, np.minimum(u0 + 1, n - 1)], 1)
+    return index, np.stack([1.0 - frac, frac], 1).astype(np.float32)
+
+
+def dense(index: np.ndarray, weight: np.ndarray, width: int) -> np.ndarray:
+    """Taps (Q, T) as a dense float32 matrix (Q, width)."""
+    out = np.zeros((len(index), width), np.float64)
+    np.add.at(
+        out, (np.repeat(np.arange(len(index)), index.shape[1]), index.ravel()), weight.ravel()
+    )
+    return out.astype(np.float32)
+
+
+def upsample_matrix(n: int) -> np.ndarray:
+    """The x2 bilinear upsampling (align_corners=False) of an axis, (n, n // 2) float32."""
+    m = n // 2
+    s = np.maximum((np.arange(n) + 0.5) / 2.0 - 0.5, 0.0)
+    l0 = np.floor(s).astype(np.int64)
+    b = s - l0
+    index = np.stack([l0, np.minimum(l0 + 1, m - 1)], 1)
+    return dense(index, np.stack([1.0 - b, b], 1), m)
+
+
+@dataclass(frozen=True)
+class GridTables:
+    """Sampling of the fixed coarse occupancy grid, separable into columns and heights.
+
+    Per frame (the backbone graph of an occupancy model), WD and DH are resampled to the grid's
+    heights and upsampled x2 along phi / rho: dense matrices, z_matrix (Z, z/2) (upsampling and
+    sampling composed), up_phi (phi, phi/2), up_rho (rho, rho/2); stacked they form the grid
+    table (phi + rho, Z * hidden). Per column (the grid head):
+
+    Attributes:
+        columns: per (x, y) column, C order: hw_index / hw_weight [X*Y, 9] (rho x phi taps of the
+            neck output, composed), side_index / side_weight [X*Y, 4]: 2 phi taps into the WD
+            rows of the grid table, then 2 rho taps into its DH rows (offset by phi).
+    """
+
+    columns: dict[str, np.ndarray]
+    z_matrix: np.ndarray
+    up_phi: np.ndarray
+    up_rho: np.ndarray
+
+    @property
+    def num_columns(self) -> int:
+        return len(self.columns["hw_index"])
+
+
+def grid_tables(config: PointOccConfig) -> GridTables:
+    """The occupancy grid's tables; checks that the grid is separable as assumed."""
+    nx, ny, nz = config.occ_coarse_size
+    q = occupancy_queries(config).reshape(nx * ny, nz, 3)
+    col, height = q[:, 0, :2], q[0, :, 2]  # (X*Y, 2) rho, phi; (Z,) z
+    if not (np.array_equal(q[:, :, :2], np.broadcast_to(col[:, None], q[:, :, :2].shape))
+            and np.array_equal(q[:, :, 2], np.broadcast_to(height, q[:, :, 2].shape))):  # fmt: skip
+        raise ValueError("occupancy queries are not separable into columns and heights")
+    n_rho, n_phi, n_z = config.grid_size
+    hw_index, hw_weight = plane_taps(col[:, 0], col[:, 1], n_rho, n_phi)
+    phi_index, phi_weight = sample_taps(col[:, 1], n_phi)
+    rho_index, rho_weight = sample_taps(col[:, 0], n_rho)
+    columns = {
+        "hw_index": hw_index,
+        "hw_weight": hw_weight,
+        "side_index": np.concatenate([phi_index, rho_index + n_phi], 1),
+        "side_weight": np.concatenate([phi_weight, rho_weight], 1),
+    }
+    z_matrix = dense(*axis_taps(height, n_z), n_z // 2)
+    return GridTables(columns, z_matrix, upsample_matrix(n_phi), upsample_matrix(n_rho))
+
+
+__all__ = [
+    "GridTables",
+    "axis_taps",
+    "dense",
+    "grid_tables",
+    "plane_taps",
+    "point_tables",
+    "sample_taps",
+    "tap_count",
+    "upsample_matrix",
+]

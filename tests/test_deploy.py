@@ -1,0 +1,148 @@
+"""The deployed modules are exact rewrites of the faithful model: sampling tables, tree pooling,
+Swin rewrites, the folded head and the grid head, each against the faithful computation."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pointocc.model import PointOcc, projector_inputs
+from pointocc.model.deploy import ErfGELU, deploy_swin, softplus
+from pointocc_runtime.config import PLANES, get_config
+from pointocc_runtime.pipeline import projector_feed
+from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_reference, pool_tree, pool_with_tree
+from pointocc_runtime.preprocess import occupancy_queries, prepare_points
+from pointocc_runtime.sampling import axis_taps, grid_tables, point_tables
+from pointocc_runtime.synthetic import toy_sweep
+
+#: float32 rewrites reorder sums and products; logits agree to a few ulps of their scale.
+REL = 1e-5
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max())
+
+
+def faithful_1d(signal: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """x2 bilinear upsampling then border grid_sample of a 1-D signal [m] at queries q, in torch
+    float64 (the faithful head's two steps)."""
+    x = torch.from_numpy(signal).double().reshape(1, 1, 1, -1)
+    n = 2 * len(signal)
+    up = F.interpolate(x, size=(1, n), mode="bilinear", align_corners=False)
+    g = torch.from_numpy(q / n * 2 - 1).double()
+    grid = torch.stack([g, torch.zeros_like(g)], -1).reshape(1, 1, -1, 2)
+    out = F.grid_sample(up, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.reshape(-1).numpy()
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 7, 16])
+def test_axis_taps_compose_upsampling_and_border_sampling(m):
+    rng = np.random.default_rng(m)
+    n = 2 * m
+    q = np.concatenate([rng.uniform(-3, n + 3, 500), np.arange(0, n + 1, 0.25), [0.5, n - 0.5]])
+    index, weight = axis_taps(q, n)
+    assert index.shape == weight.shape == (len(q), min(3, m))
+    assert index.min() >= 0 and index.max() < m
+    assert np.all(np.diff(index, axis=1) == 1)  # consecutive taps
+    np.testing.assert_allclose(weight.sum(1), 1.0, atol=1e-6)
+    for _ in range(3):
+        signal = rng.standard_normal(m)
+        ours = (signal[index] * weight.astype(np.float64)).sum(1)
+        np.testing.assert_allclose(ours, faithful_1d(signal, q), atol=1e-6)
+
+
+def test_grid_tables_are_separable_and_match_the_query_grid():
+    config = get_config("nano-occ")
+    tables = grid_tables(config)
+    nx, ny, nz = config.occ_coarse_size
+    assert tables.num_columns == nx * ny and tables.z_matrix.shape == (nz, config.grid_size[2] // 2)
+    q = occupancy_queries(config)
+    per_point = point_tables(q, config)
+    hw = per_point["hw_index"].reshape(nx * ny, nz, -1)
+    assert np.array_equal(hw, np.broadcast_to(tables.columns["hw_index"][:, None], hw.shape))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pool_tree_equals_scatter_max_bitwise(seed):
+    rng = np.random.default_rng(seed)
+    m, k = int(rng.integers(1, 30)), int(rng.integers(1, 5))
+    n = int(rng.integers(2, 3000))
+    # skewed slot sizes: a few slots with hundreds of points, many with one, some dropped
+    slot = np.minimum(rng.geometric(0.02 if seed % 2 else 0.5, n) - 1, m * k)
+    features = rng.standard_normal((n, 5)).astype(np.float32)
+    tree = pool_tree(slot, m, k)
+    assert len(tree.levels) == POOL_DEPTH and tree.rows.shape == (m, k)
+    assert all(level.shape[1] == ARITY and len(level) >= 2 for level in tree.levels)
+    assert np.array_equal(pool_with_tree(features, tree), pool_reference(features, slot, m * k))
+
+
+def test_pool_tree_refuses_a_slot_deeper_than_the_tree():
+    slot = np.zeros(ARITY**POOL_DEPTH + 1, np.int64)
+    with pytest.raises(ValueError, match="more than 65,536 points"):
+        pool_tree(slot, 1, 1)
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_deployed_projector_equals_the_faithful_one(name):
+    """Same maxima (the tree is exact), same MLPs: the planes agree to float32 rounding of the
+    batch statistics, which both compute identically -> bitwise in practice."""
+    config = get_config(name)
+    torch.manual_seed(0)
+    model = PointOcc(config).eval()
+    prepared = prepare_points(toy_sweep(6000, seed=3), config)
+    deployed = model.graphs()["projector"]
+    with torch.no_grad():
+        ours = deployed(*[torch.from_numpy(v) for v in projector_feed(prepared).values()])
+        ref = model.project(*projector_inputs(prepared))
+    for a, b in zip(ours, ref):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["nano-occ", "occ-t"])
+def test_deployed_swin_equals_the_faithful_one(name):
+    config = get_config(name)
+    torch.manual_seed(1)
+    model = PointOcc(config).eval()
+    with torch.no_grad():
+        for module in model.modules():  # a visible relative position bias
+            if hasattr(module, "relative_position_bias_table"):
+                module.relative_position_bias_table.normal_(0, 1)
+    swin = deploy_swin(model.lidar_backbone)
+    assert not any(isinstance(m, torch.nn.GELU) for m in swin.modules())
+    assert any(isinstance(m, torch.nn.GELU) for m in model.lidar_backbone.modules())  # untouched
+    x = torch.randn(1, config.point_channels, 45, 30)
+    with torch.no_grad():
+        for a, b in zip(swin(x), model.lidar_backbone(x)):
+            assert rel(a, b) < REL
+
+
+def test_erf_gelu_and_softplus_match_torch():
+    x = torch.cat([torch.linspace(-100, 100, 20001), torch.randn(10000) * 3]).double()
+    assert float((ErfGELU()(x) - F.gelu(x)).abs().max()) < 1e-12
+    assert float((softplus(x) - F.softplus(x, threshold=1e9)).abs().max()) < 1e-12
+    x32 = x.float()
+    assert float((softplus(x32) - F.softplus(x32)).abs().max()) < 1e-5 * float(x32.abs().max())
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_deployed_heads_equal_the_faithful_head(name):
+    """Random planes and queries inside, on the border of and outside the partition."""
+    config = get_config(name)
+    torch.manual_seed(2)
+    model = PointOcc(config).eval()
+    planes = [torch.randn(1, config.point_channels, *config.plane_shape(p)) for p in PLANES]
+    graphs = model.graphs()
+    rng = np.random.default_rng(0)
+    queries = rng.uniform(-2, np.array(config.grid_size) + 2, (3000, 3)).astype(np.float32)
+    with torch.no_grad():
+        tpv = model.encode(*planes)
+        rows = graphs["backbone"](*planes)
+        ref = model.tpv_aggregator(*tpv, torch.from_numpy(queries))
+        tables = [torch.from_numpy(v) for v in point_tables(queries, config).values()]
+        assert rel(graphs["head"](*rows[:3], *tables), ref) < REL
+        if config.task == "occ":
+            columns = [torch.from_numpy(v) for v in grid_tables(config).columns.values()]
+            grid = graphs["grid_head"](rows[0], *rows[3:], *columns)  # (X*Y, Z, classes)
+            coarse = model.occupancy_logits(tpv)  # (classes, X, Y, Z)
+            ours = grid.permute(2, 0, 1).reshape(coarse.shape)
+            assert rel(ours, coarse) < REL
