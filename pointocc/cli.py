@@ -299,7 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 
-    sources = "synthetic[:N], folder:PATH[:GLOB], nuscenes:ROOT[:VER[:OCCROOT]], semantickitti:PATH"
+    sources = (
+        "synthetic[:N], folder:PATH[:GLOB], nuscenes:ROOT[:VER[:OCCROOT]], "
+        "occ3d:ROOT:VER:OCC3DROOT, semantickitti:PATH"
+    )
     p = sub.add_parser("train", help="train a config on a data source (torchrun for DDP)")
     p.add_argument("--config", required=True, help=f"preset name ({names})")
     p.add_argument("--data", required=True, help=f"training source: {sources}")

@@ -656,7 +656,8 @@ class NuScenesSource(Sequence):
         - occupancy: uint8 `occ_size` from OpenOccupancy (`<occupancy_root>/scene_<scene token>/
           occupancy/<lidar token>.npy`), or None without `occupancy_root`. On the native grid
           (`OPENOCCUPANCY_SIZE` over `OPENOCCUPANCY_RANGE`) by `openoccupancy_dense`, on any
-          other grid by `openoccupancy_resampled`.
+          other grid by `openoccupancy_resampled`. (`occ3d.Occ3DSource` serves Occ3D-nuScenes
+          ground truth instead.)
 
     Args:
         dataroot: the nuScenes folder (holding samples/, sweeps/, lidarseg/ and the version folder).
@@ -687,12 +688,13 @@ class NuScenesSource(Sequence):
         self.occupancy_root = Path(occupancy_root) if occupancy_root is not None else None
         if self.occupancy_root is not None and not self.occupancy_root.is_dir():
             raise SourceError(f"OpenOccupancy folder {self.occupancy_root} is not a directory")
-        self.occ_size, self.occ_range = _occupancy_grid(occ_size, occ_range)
+        self.occ_size, self.occ_range = self._checked_grid(occ_size, occ_range)
         table_dir = self.dataroot / version
         if not table_dir.is_dir():
             raise SourceError(f"nuScenes tables {table_dir} not found (dataroot/version)")
 
         scenes = _load_table(table_dir, "scene")
+        self.scene_names = {s["token"]: s["name"] for s in scenes}
         samples = _by_token(_load_table(table_dir, "sample"))
         sensors = _by_token(_load_table(table_dir, "sensor"))
         calibs = _by_token(_load_table(table_dir, "calibrated_sensor"))
@@ -784,13 +786,22 @@ class NuScenesSource(Sequence):
             labels = np.zeros(len(points), np.uint8)
             labels[:n_key] = self._map(general)
 
-        occupancy = None
-        if self.occupancy_root is not None:
-            path = self.occupancy_root / f"scene_{scene_token}" / "occupancy" / f"{token}.npy"
-            if not path.is_file():
-                raise SourceError(f"OpenOccupancy ground truth {path} is missing")
-            occupancy = self._occupancy(path)
-        return Frame(token, points, labels, occupancy)
+        return Frame(token, points, labels, self._read_occupancy(token, scene_token))
+
+    def _checked_grid(
+        self, occ_size: Sequence[int], occ_range: Sequence[float]
+    ) -> tuple[tuple[int, int, int], tuple[float, ...]]:
+        """The checked occupancy grid of the frames (subclasses with other labels override it)."""
+        return _occupancy_grid(occ_size, occ_range)
+
+    def _read_occupancy(self, token: str, scene_token: str) -> np.ndarray | None:
+        """uint8 `occ_size` OpenOccupancy labels of a key frame, or None without a root."""
+        if self.occupancy_root is None:
+            return None
+        path = self.occupancy_root / f"scene_{scene_token}" / "occupancy" / f"{token}.npy"
+        if not path.is_file():
+            raise SourceError(f"OpenOccupancy ground truth {path} is missing")
+        return self._occupancy(path)
 
     def _occupancy(self, path: Path) -> np.ndarray:
         """uint8 `occ_size` labels of one OpenOccupancy file, resampled off the native grid."""

@@ -15,6 +15,14 @@
                               OCCROOT/scene_<scene token>/occupancy/<lidar token>.npy),
                               resampled onto the config's occ_size / occ_range when they differ
                               from OpenOccupancy's 512 x 512 x 40 grid
+    occ3d:DATAROOT:VERSION:OCC3DROOT
+                              the frames of nuscenes: (VERSION empty = v1.0-trainval), for
+                              occupancy configs only: key frame + 10 earlier sweeps, with the
+                              Occ3D-nuScenes ground truth under OCC3DROOT (required; the `gts`
+                              layout OCC3DROOT/<scene name>/<sample token>/labels.npz) moved from
+                              the EGO frame onto the config's LiDAR-frame occ_size / occ_range:
+                              free -> empty, the 16 classes kept; "others", voxels outside Occ3D
+                              and voxels unobserved by the LiDAR (mask_lidar = 0) -> 255 (ignore)
     semantickitti:PATH[:SEQUENCES]
                               SemanticKITTI scans with 19-class labels; PATH holds sequences/ or
                               *.bin + *.label; SEQUENCES comma-separated (default 00-07,09,10 for
@@ -173,6 +181,8 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
             occ_size=config.occ_size,
             occ_range=config.occ_range,
         )
+    if kind == "occ3d":
+        return _open_occ3d(spec, rest, config, split)
     if kind == "semantickitti":
         from .semantickitti import TRAIN_SEQUENCES, VAL_SEQUENCES, SemanticKittiSource
 
@@ -199,5 +209,35 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
         return SemanticKittiSource(path, sequences)
     raise SourceError(
         f"unknown data source {spec!r}; expected synthetic[:N], folder:PATH[:GLOB], "
-        "nuscenes:DATAROOT[:VERSION] or semantickitti:PATH"
+        "nuscenes:DATAROOT[:VERSION[:OCCROOT]], occ3d:DATAROOT:VERSION:OCC3DROOT or "
+        "semantickitti:PATH"
+    )
+
+
+def _open_occ3d(spec: str, rest: str, config: PointOccConfig, split: str) -> Sequence:
+    """The `occ3d:DATAROOT:VERSION:OCC3DROOT` source (`rest` is what follows `occ3d:`)."""
+    from .occ3d import Occ3DSource
+
+    usage = "occ3d:DATAROOT:VERSION:OCC3DROOT"
+    if config.task != "occ":
+        raise SourceError(
+            f"{spec}: Occ3D ground truth is voxel occupancy: use an occupancy config (occ, "
+            f"nano-occ), not {config.name!r}"
+        )
+    dataroot, _, rest = rest.partition(":")
+    version, _, occ3d_root = rest.partition(":")
+    if not dataroot:
+        raise SourceError(f"occ3d source needs a path: {usage}")
+    if not occ3d_root:
+        raise SourceError(
+            f"{spec}: the occ3d source needs the Occ3D-nuScenes ground truth folder (gts): {usage}"
+        )
+    return Occ3DSource(
+        dataroot,
+        version or "v1.0-trainval",
+        split,
+        sweeps=10,
+        occ3d_root=occ3d_root,
+        occ_size=config.occ_size,
+        occ_range=config.occ_range,
     )
