@@ -31,12 +31,14 @@ FILES = {g: f"{g}.onnx" for g in GRAPHS}
 
 Shape = tuple[int | str, ...]
 
-#: Queries per head call, in PyTorch and in the runtime: bounds the head's peak memory (about
-#: 1.5 KB a query at the paper's widths) without making the per-call overhead visible.
-DEFAULT_CHUNK = 65_536
-#: Columns of the coarse occupancy grid per grid_head call (x Z queries; 1,280 for
-#: OpenOccupancy): the call's temporaries (about 5 x G x Z x H floats) stay in cache.
-DEFAULT_GRID_CHUNK = 64
+#: Queries per head call, in PyTorch and in the runtime: the deployed head gathers 27 rows of
+#: `hidden` floats per query (40 KB at the paper's widths), so a call's temporaries stay in cache
+#: while the per-call overhead stays invisible.
+DEFAULT_CHUNK = 4096
+#: Columns of the coarse occupancy grid per grid_head call (x Z queries; 5,120 for
+#: OpenOccupancy): fastest of 32..2048 measured on the paper model (temporaries of about
+#: 5 x G x Z x H floats, 40 MB, stay in the last-level cache).
+DEFAULT_GRID_CHUNK = 256
 
 
 @dataclass(frozen=True)

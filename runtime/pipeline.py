@@ -20,6 +20,9 @@ from .sampling import GridTables, grid_tables, point_tables
 from .session import GraphSession
 from .upsample import occupancy_argmax
 
+#: onnxruntime memory arena per graph (see `GraphSession`).
+ARENA = {"projector": "shrink", "backbone": "off", "head": "keep", "grid_head": "keep"}
+
 
 def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
     """(Q, classes) logits -> uint8 labels. Segmentation never predicts class 0 (noise), as the
@@ -58,7 +61,9 @@ class Pipeline:
         self.model = model
         self.config: PointOccConfig = model.config
         self.sessions = {
-            name: GraphSession(model.graph_path(name), contract, threads, providers)
+            name: GraphSession(
+                model.graph_path(name), contract, threads, providers, arena=ARENA[name]
+            )
             for name, contract in model.contracts.items()
         }
         self.timings: dict[str, float] = {}

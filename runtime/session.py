@@ -9,6 +9,8 @@ import onnxruntime as ort
 
 from .contract import GraphContract
 
+ARENA_MODES = ("off", "keep", "shrink")
+
 
 class GraphSession:
     """A session for one graph, fed and read by the contract's names.
@@ -18,6 +20,8 @@ class GraphSession:
         contract: its contract from the manifest.
         threads: intra-op threads (None: onnxruntime's default, one per core).
         providers: onnxruntime execution providers (default: CPU).
+        arena: onnxruntime's CPU memory arena: "off", "keep" or "shrink" (released after each
+            run).
     """
 
     def __init__(
@@ -26,14 +30,25 @@ class GraphSession:
         contract: GraphContract,
         threads: int | None = None,
         providers: list[str] | None = None,
+        arena: str = "off",
     ):
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.inter_op_num_threads = 1
-        # No arena: it keeps the peak of every stage reserved (5.3 GB instead of 3.0 GB for the
-        # paper occupancy model on a 271k-point cloud); the memory-pattern planner stays on.
-        options.enable_cpu_mem_arena = False
+        # onnxruntime's CPU arena reuses memory instead of mapping fresh pages for every large
+        # temporary (without it the same grid head took 2 s or 12 s in two processes, depending
+        # on malloc's history), but keeps its peak reserved: "keep" for the heads, called
+        # hundreds of times per frame with tens of MB; "shrink" (arena released at the end of
+        # each run) for the projector; "off" for the backbone, whose peak would otherwise stay
+        # reserved beside the next stage's (5.3 GB instead of 3.0 GB for the paper occupancy
+        # model, measured with the arena on everywhere).
+        if arena not in ARENA_MODES:
+            raise ValueError(f"arena must be one of {ARENA_MODES}, got {arena!r}")
+        options.enable_cpu_mem_arena = arena != "off"
+        self.run_options = ort.RunOptions()
+        if arena == "shrink":
+            self.run_options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
         if threads:
             options.intra_op_num_threads = threads
         # The three graphs run one after another: idle threads must not spin between them.
@@ -52,4 +67,4 @@ class GraphSession:
 
     def run(self, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Run with {input name: array}; returns the outputs in contract order."""
-        return self.session.run(self.contract.output_names, feed)
+        return self.session.run(self.contract.output_names, feed, self.run_options)

@@ -301,6 +301,83 @@ def test_bench_with_torch_reports_the_speedup(seg_dir, sweep_file, capsys):
     assert doc["speedup_vs_torch"] == pytest.approx(expected, rel=1e-12)
 
 
+def test_bench_reports_macs_and_throughput_per_stage(seg_dir, sweep_file, capsys):
+    """Every counted stage gets its MACs and GFLOP/s = 2 * MACs / its median time."""
+    argv = ["bench", "--model", seg_dir, "--points", sweep_file, "--runs", "1", "--json"]
+    doc = run_json(capsys, argv)
+    assert set(doc["macs"]) == {"projector", "backbone", "head"}
+    manifest = json.loads((seg_dir / "manifest.json").read_text())
+    assert doc["macs"]["backbone"] == manifest["backbone_macs"] > 0
+    for stage, rate in doc["gflop_per_s"].items():
+        expected = 2 * doc["macs"][stage] / (doc["stages"][stage]["p50_ms"] / 1e3) / 1e9
+        assert rate == pytest.approx(expected, rel=1e-12), stage
+
+
+def test_bench_scaling_reports_each_point_count(seg_dir, sweep_file, capsys):
+    """--scaling repeats the benchmark at each count (subsampled below the cloud's size,
+    duplicated with jitter above it); the head of a segmentation model grows with N."""
+    argv = ["bench", "--model", seg_dir, "--points", sweep_file, "--runs", "1", "--json"]
+    doc = run_json(capsys, [*argv, "--scaling", "3000,24000"])
+    runs = doc["scaling"]
+    assert [r["points"] for r in runs] == [3000, 24000]
+    assert runs[1]["macs"]["projector"] > runs[0]["macs"]["projector"]
+    assert runs[1]["macs"]["backbone"] == runs[0]["macs"]["backbone"]
+
+
+def test_resampled_clouds_have_the_asked_size_and_no_repeated_point():
+    from pointocc_runtime.bench import resample_points
+
+    cloud = toy_sweep(5000, seed=1)
+    small, large = resample_points(cloud, 1200), resample_points(cloud, 12_000)
+    assert small.shape == (1200, 5) and large.shape == (12_000, 5)
+    assert len(np.unique(small, axis=0)) == 1200 and len(np.unique(large, axis=0)) == 12_000
+    assert np.array_equal(large[:5000], cloud)
+
+
+def test_int8_export_quantises_only_the_backbone_and_passes_its_own_bar(
+    sweep_file, tmp_path, capsys
+):
+    """--precision int8: the backbone's MatMuls become MatMulInteger (standard operators), the
+    other graphs are untouched; parity reports the precision and passes on labels >= 99%."""
+    import onnx
+
+    out = tmp_path / "int8"
+    rc, _, err = run_main(["export", "--config", "nano-seg", "--precision", "int8", "--out", out])
+    assert rc == 0, err
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["precision"] == "int8"
+    ops = {g: {n.op_type for n in onnx.load(str(out / f"{g}.onnx")).graph.node}
+           for g in ("projector", "backbone", "head")}  # fmt: skip
+    assert "MatMulInteger" in ops["backbone"] and "DynamicQuantizeLinear" in ops["backbone"]
+    assert not any("Integer" in op for g in ("projector", "head") for op in ops[g])
+    argv = ["parity", "--model", out, "--points", sweep_file, "--json", "--repeats", "2"]
+    assert main([str(a) for a in argv]) in (0, 1)
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["precision"] == "int8"
+    assert (
+        doc["graphs"]["projector"]["max_rel"] <= 1e-4 and doc["graphs"]["head"]["max_rel"] <= 1e-4
+    )
+    assert doc["passed"] == (doc["label_agreement"] >= 0.99 and doc["deterministic"])
+
+
+def test_eval_of_a_model_directory_equals_eval_of_its_checkpoint(tmp_path, capsys):
+    """`eval --model DIR` scores the ONNX pipeline exactly like `eval --checkpoint` scores the
+    PyTorch model it was exported from (same labels up to float rounding on 2 scenes)."""
+    from pointocc.model import PointOcc, save_checkpoint
+    from pointocc_runtime.config import get_config
+
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    ckpt = tmp_path / "model.pt"
+    save_checkpoint(PointOcc(get_config("nano-seg")), str(ckpt))
+    out = tmp_path / "dir"
+    assert run_main(["export", "--config", "nano-seg", "--checkpoint", ckpt, "--out", out])[0] == 0
+    a = run_json(capsys, ["eval", "--checkpoint", ckpt, "--data", "synthetic:2", "--json"])
+    b = run_json(capsys, ["eval", "--model", out, "--data", "synthetic:2", "--json"])
+    assert a["task"] == b["task"] == "seg"
+    assert b["miou"] == pytest.approx(a["miou"], abs=1e-3)
+
+
 # -- errors --------------------------------------------------------------------------------------
 
 

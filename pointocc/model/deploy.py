@@ -47,10 +47,11 @@ from .swin import FFN, Swin, WindowMSA
 
 
 def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
-    """Weighted sum of gathered rows: rows (R, ...), index / weight (Q, T) -> (Q, ...)."""
-    gathered = rows[index]  # (Q, T, ...)
-    w = weight.reshape(*weight.shape, *([1] * (rows.dim() - 1)))
-    return (gathered * w).sum(1)
+    """Weighted sum of gathered rows: rows (R, ...), index / weight (Q, T) -> (Q, ...), as one
+    batched (1 x T) @ (T x row) product per query (no elementwise pass over the gathered taps)."""
+    gathered = rows[index].flatten(2)  # (Q, T, row)
+    out = weight.unsqueeze(1) @ gathered  # (Q, 1, row)
+    return out.reshape(index.shape[0], *rows.shape[1:])
 
 
 def softplus(x: Tensor) -> Tensor:
@@ -272,7 +273,7 @@ class GridHead(nn.Module):
     ) -> Tensor:
         """HW rows + the per-frame grid table + taps of G columns -> logits (G, Z, classes)."""
         g, hidden = hw_index.shape[0], tpv_hw.shape[1]
-        side = side_weight.unsqueeze(1) @ grid_table[side_index]  # (G, 1, Z * hidden)
+        side = tap_sum(grid_table, side_index, side_weight)  # (G, Z * hidden)
         h = side.reshape(g, -1, hidden) + tap_sum(tpv_hw, hw_index, hw_weight).unsqueeze(1)
         return self.decode(h)  # (G, Z, classes)
 
