@@ -1,5 +1,5 @@
-"""pointocc_export: the PointOcc model as three ONNX graphs (projector, backbone, head), checked
-and measured against PyTorch."""
+"""pointocc_export: the PointOcc model as ONNX graphs (projector, backbone, head, and grid_head for
+occupancy), exported from exact rewrites of the model, checked and measured against PyTorch."""
 
 from .checks import GraphCheckError, check_graph, lint_operators
 from .exporter import DEFAULT_OPSET, ExportError, export_model

@@ -62,7 +62,7 @@ def export_model(
     weights: dict[str, Any] | None = None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Export the three graphs into `out_dir` (replaced if it is an earlier model directory).
+    """Export the graphs into `out_dir` (replaced if it is an earlier model directory).
 
     Args:
         model: the model; its config goes into the manifest and every graph's metadata.

@@ -1,6 +1,6 @@
 """`pointocc demo`: the whole deployment on a generated scene.
 
-Build (or load) a model, export its three ONNX graphs, run the onnxruntime pipeline on a generated
+Build (or load) a model, export its ONNX graphs, run the onnxruntime pipeline on a generated
 sweep, print the parity table against PyTorch and the per-stage timings of both.
 """
 

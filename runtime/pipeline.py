@@ -1,4 +1,4 @@
-"""The deployed PointOcc: numpy preprocessing, three onnxruntime graphs, streamed occupancy output.
+"""The deployed PointOcc: numpy preprocessing, the onnxruntime graphs, occupancy labels.
 
 pipeline = Pipeline.from_dir("model/")
 labels = pipeline.segment(points)            # uint8 [N], classes 1..16
@@ -53,7 +53,7 @@ def padded(tables: dict[str, np.ndarray], rows: int) -> dict[str, np.ndarray]:
 
 
 class Pipeline:
-    """The three graphs of a model directory, run on raw LiDAR points."""
+    """The graphs of a model directory, run on raw LiDAR points."""
 
     def __init__(
         self, model: ModelDir, threads: int | None = None, providers: list[str] | None = None

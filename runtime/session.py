@@ -51,7 +51,7 @@ class GraphSession:
             self.run_options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
         if threads:
             options.intra_op_num_threads = threads
-        # The three graphs run one after another: idle threads must not spin between them.
+        # The graphs run one after another: idle threads must not spin between them.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.contract = contract
         self.session = ort.InferenceSession(

@@ -1,7 +1,7 @@
-"""The deployed form of the backbone and head: the faithful model rewritten exactly for inference.
+"""The deployed form of the model: the faithful modules rewritten exactly for inference.
 
-These modules are what the backbone, head and grid_head graphs are exported from. They hold
-weights derived from a trained `PointOcc` and give its logits up to float rounding:
+These modules are what the projector, backbone, head and grid_head graphs are exported from. They
+hold weights derived from a trained `PointOcc` and give its logits up to float rounding:
 
 - The head's first Linear (F -> hidden) moves onto the planes after the neck, before any
   upsampling: x2 bilinear upsampling and bilinear border sampling are linear maps whose weights
