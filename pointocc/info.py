@@ -75,7 +75,7 @@ def mac_counts(config: PointOccConfig, num_points: int) -> dict[str, int]:
 
 
 def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[Any]]:
-    """Tensor shapes at every graph boundary; "M_hw" etc. are the occupied cells per plane."""
+    """Tensor shapes at every boundary of the faithful model; "M_hw" etc. are occupied cells."""
     n, c, f = num_points, config.point_channels, config.neck_channels
     q = num_queries(config, num_points)
     shapes: dict[str, list[Any]] = {"projector.features": [n, 10]}
@@ -88,7 +88,7 @@ def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[A
         for s, (u, v) in enumerate(config.stage_shapes(p)[1:], start=1):
             shapes[f"backbone.{p}.stage{s}"] = [1, config.stage_dims[s], u, v]
         shapes[f"backbone.{p}.neck"] = [1, f, *config.tpv_shape(p)]
-        shapes[f"backbone.{p}"] = [1, f, *config.plane_shape(p)]  # upsampled x2: graph output
+        shapes[f"backbone.{p}"] = [1, f, *config.plane_shape(p)]  # the faithful encoder, upsampled x2
     shapes["head.queries"] = [q, 3]
     shapes["head.logits"] = [q, config.num_classes]
     if config.task == "occ":
