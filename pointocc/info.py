@@ -88,11 +88,8 @@ def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[A
         for s, (u, v) in enumerate(config.stage_shapes(p)[1:], start=1):
             shapes[f"backbone.{p}.stage{s}"] = [1, config.stage_dims[s], u, v]
         shapes[f"backbone.{p}.neck"] = [1, f, *config.tpv_shape(p)]
-        shapes[f"backbone.{p}"] = [
-            1,
-            f,
-            *config.plane_shape(p),
-        ]  # the faithful encoder, upsampled x2
+        # the faithful encoder's output, upsampled x2
+        shapes[f"backbone.{p}"] = [1, f, *config.plane_shape(p)]
     shapes["head.queries"] = [q, 3]
     shapes["head.logits"] = [q, config.num_classes]
     if config.task == "occ":
