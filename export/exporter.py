@@ -23,10 +23,11 @@ import torch
 
 import pointocc
 from pointocc.model import PointOcc
+from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.contract import DEFAULT_CHUNK, DEFAULT_GRID_CHUNK, contracts, graph_names
 from pointocc_runtime.model_dir import FORMAT, FORMAT_VERSION, MANIFEST, sha256_file
 from pointocc_runtime.pipeline import Pipeline, padded, projector_feed
-from pointocc_runtime.preprocess import prepare_points
+from pointocc_runtime.preprocess import PreparedPoints, prepare_points
 from pointocc_runtime.sampling import grid_tables, point_tables
 from pointocc_runtime.synthetic import toy_sweep
 
@@ -106,14 +107,17 @@ def export_model(
 
 def graph_examples(
     graphs: dict[str, torch.nn.Module],
-    config,
-    prepared,
+    config: PointOccConfig,
+    prepared: PreparedPoints,
     chunk: int,
     grid_chunk: int,
     static_head: bool,
 ) -> dict[str, list[torch.Tensor]]:
     """Example inputs of every graph, each the previous graph's PyTorch output on one sweep."""
-    tensors = lambda feed: [torch.from_numpy(np.ascontiguousarray(v)) for v in feed.values()]  # noqa: E731
+
+    def tensors(feed: dict[str, np.ndarray]) -> list[torch.Tensor]:
+        return [torch.from_numpy(np.ascontiguousarray(v)) for v in feed.values()]
+
     proj_in = tensors(projector_feed(prepared))
     with torch.no_grad():
         planes = list(graphs["projector"](*proj_in))

@@ -81,8 +81,10 @@ class Pipeline:
         return cls(read_model_dir(path, verify=verify), threads, providers)
 
     def _fixed(self, graph: str) -> int | None:
-        first = self.model.contracts[graph].inputs[3].shape[0]
-        return first if isinstance(first, int) else None
+        """Queries (head) or columns (grid_head) per call of a static head; None if dynamic."""
+        spec = next(s for s in self.model.contracts[graph].inputs if s.name == "hw_index")
+        rows = spec.shape[0]
+        return rows if isinstance(rows, int) else None
 
     # -- stages --------------------------------------------------------------------------------
 

@@ -194,12 +194,6 @@ def test_static_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path
     assert compare(a_logits, b_logits)["max_rel"] < 1e-6
 
 
-def _reference_outputs(onx: onnx.ModelProto, feed: dict) -> list[np.ndarray]:
-    from onnx.reference import ReferenceEvaluator
-
-    return ReferenceEvaluator(onx).run(None, feed)
-
-
 def test_static_grid_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path):
     dynamic_dir, model = exported("nano-occ")
     _, weights = build_model(model.config, None, 0)
