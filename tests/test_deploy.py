@@ -1,13 +1,16 @@
 """The deployed modules are exact rewrites of the faithful model: sampling tables, tree pooling,
 Swin rewrites, the folded head and the grid head, each against the faithful computation."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from pointocc.model import PointOcc, projector_inputs
-from pointocc.model.deploy import ErfGELU, deploy_swin, softplus
+from pointocc.model.deploy import DeployPointMLP, ErfGELU, deploy_swin, softplus
+from pointocc.model.projector import STAT_BLOCK, BatchStatNorm, point_mlp
 from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.pipeline import projector_feed
 from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_reference, pool_tree, pool_with_tree
@@ -84,8 +87,7 @@ def test_pool_tree_refuses_a_slot_deeper_than_the_tree():
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_deployed_projector_equals_the_faithful_one(name):
-    """Same maxima (the tree is exact), same MLPs: the planes agree to float32 rounding of the
-    batch statistics, which both compute identically -> bitwise in practice."""
+    """Same maxima (the tree is exact), same MLPs and batch statistics up to float32 rounding."""
     config = get_config(name)
     torch.manual_seed(0)
     model = PointOcc(config).eval()
@@ -95,7 +97,33 @@ def test_deployed_projector_equals_the_faithful_one(name):
         ours = deployed(*[torch.from_numpy(v) for v in projector_feed(prepared).values()])
         ref = model.project(*projector_inputs(prepared))
     for a, b in zip(ours, ref):
-        assert torch.equal(a, b)
+        assert a.shape == b.shape and rel(a, b) < REL
+
+
+@pytest.mark.parametrize("n", [2, 3, 511, 512, 513, 1024, 5000])
+def test_deployed_point_mlp_keeps_the_batch_statistics(n):
+    """Padding to whole blocks with copies of row 0 and taking them back out of the sums gives
+    the faithful statistics: against the faithful MLP in float64, the deployed float32 one is
+    within 2e-6 of the output scale (measured: a few 1e-7), or within 10x the faithful float32
+    MLP's own error where that is larger (2 or 3 points: a batch variance of near-equal values
+    amplifies any rounding, the faithful one's included), for point counts below, at and across
+    the block size. Rows from N on are copies of row 0's output."""
+    torch.manual_seed(n)
+    mlp = point_mlp(10, 32)
+    with torch.no_grad():
+        for m in mlp.modules():  # non-trivial affine parameters
+            if isinstance(m, BatchStatNorm):
+                m.weight.normal_(1, 0.5)
+                m.bias.normal_(0, 0.5)
+    x = torch.randn(n, 10) * torch.tensor([1, 1, 1, 30, 3, 2, 50, 50, 2, 100.0]) + 20
+    deployed = DeployPointMLP(mlp)
+    with torch.no_grad():
+        ours = deployed(x)
+        faithful = mlp(x)
+        ref64 = copy.deepcopy(mlp).double()(x.double())
+    assert ours.shape == (n + (-n) % STAT_BLOCK, 32)
+    assert rel(ours[:n].double(), ref64) < max(2e-6, 10 * rel(faithful.double(), ref64))
+    assert torch.equal(ours[n:], ours[:1].expand(len(ours) - n, -1))
 
 
 @pytest.mark.parametrize("name", ["nano-occ", "occ-t"])

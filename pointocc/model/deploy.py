@@ -22,6 +22,11 @@ hold weights derived from a trained `PointOcc` and give its logits up to float r
   q's weights: no Split of the qkv tensor, no scaling pass.
 - The projector pools by a tree of duplicate-free gathers and maxima instead of a scatter-max
   (`pointocc_runtime.pooling`): the same maxima, bitwise, on every onnxruntime thread count.
+- Its point MLP (`DeployPointMLP`) takes the same two-level batch statistics without copying a
+  slice of every activation: the points are padded to whole blocks with copies of the first one,
+  kept out of the sums by a 0/1 mask in a batched product; a Linear followed by batch
+  normalisation outputs centred rows directly (its bias becomes -mean(input) @ W^T), and the
+  normalisation itself is one BatchNormalization with mean 0.
 - For the fixed occupancy grid (`GridHead`) the query grid is separable: the HW sample is
   shared by all heights of a column, and WD / DH are resampled to the grid's heights and
   upsampled along phi / rho once per frame (in the backbone graph), leaving 2 taps per query on
@@ -42,7 +47,7 @@ from pointocc_runtime.sampling import grid_tables
 
 from .head import TPVHead
 from .neck import FPN
-from .projector import Projector
+from .projector import STAT_BLOCK, BatchStatNorm, Projector
 from .swin import FFN, Swin, WindowMSA
 
 
@@ -152,6 +157,60 @@ def deploy_swin(backbone: Swin) -> Swin:
     return out
 
 
+def padded_sum(x: Tensor, mask: Tensor) -> Tensor:
+    """Column sums of the real rows of x (N + pad, C), N + pad a multiple of STAT_BLOCK, with
+    mask (blocks, 1, STAT_BLOCK) 1 on real rows and 0 on the padding: the two-level sums of
+    `projector.batch_mean` (block sums as one batched (1 x block) @ (block x C) product, then
+    their sum), the padding multiplied by zero."""
+    blocks = mask @ x.reshape(mask.shape[0], STAT_BLOCK, x.shape[1])  # (blocks, 1, C)
+    return blocks.sum(0)[0]  # (C,)
+
+
+class DeployPointMLP(nn.Module):
+    """The faithful point MLP (`projector.point_mlp`) with the same batch statistics, computed
+    without slicing: every BatchStatNorm becomes a BatchNormalization with the sweep's
+    statistics, and a Linear before one outputs centred rows.
+
+    The input is padded to a multiple of STAT_BLOCK rows with copies of the first point (finite
+    at every layer), which a 0/1 mask keeps out of every sum.
+    """
+
+    def __init__(self, mlp: nn.Sequential):
+        super().__init__()
+        self.layers = nn.ModuleList(mlp)
+
+    @staticmethod
+    def _normalise(centred: Tensor, norm: BatchStatNorm, n: int, mask: Tensor) -> Tensor:
+        var = padded_sum(centred * centred, mask) / n  # (C,) biased, as the faithful one
+        zero = torch.zeros_like(var)
+        return F.batch_norm(centred, zero, var, norm.weight, norm.bias, False, 0.0, norm.eps)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(N, F) -> (N + pad, C), N >= 2; rows from N on are the padding (row 0's copies),
+        which the pooling never reads."""
+        n = features.shape[0]
+        pad = (STAT_BLOCK - n % STAT_BLOCK) % STAT_BLOCK
+        x = torch.cat([features, features[:1].expand(pad, features.shape[1])])  # (N + pad, F)
+        mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
+        layers = list(self.layers)
+        i = 0
+        while i < len(layers):
+            layer = layers[i]
+            norm = layers[i + 1] if i + 1 < len(layers) else None
+            if isinstance(layer, BatchStatNorm):
+                mean = padded_sum(x, mask) / n
+                x = self._normalise(x - mean, layer, n, mask)
+            elif isinstance(layer, nn.Linear) and isinstance(norm, BatchStatNorm):
+                mean = padded_sum(x, mask) / n  # (C_in,) mean of the Linear's input
+                centred = F.linear(x, layer.weight, -(mean @ layer.weight.t()))  # y - mean(y)
+                x = self._normalise(centred, norm, n, mask)
+                i += 1
+            else:
+                x = layer(x)
+            i += 1
+        return x
+
+
 class DeployProjector(nn.Module):
     """The projector graph: the faithful projector's MLPs around tree pooling."""
 
@@ -159,12 +218,13 @@ class DeployProjector(nn.Module):
         super().__init__()
         self.config = projector.config
         self.projector = projector
+        self.point_mlp = DeployPointMLP(projector.point_mlp)
 
     def forward(self, features: Tensor, *planes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Features (N, 10) + per plane: POOL_DEPTH tree levels (T_l, ARITY), rows (M, K),
         cells (M,) -> hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho)."""
         cfg = self.config
-        f = self.projector.point_mlp(features)  # (N, C)
+        f = self.point_mlp(features)  # (N, C)
         per_plane = len(planes) // len(PLANES)
         out = []
         for i, p in enumerate(PLANES):
@@ -280,6 +340,7 @@ class GridHead(nn.Module):
 
 __all__ = [
     "DeployEncoder",
+    "DeployPointMLP",
     "DeployProjector",
     "FoldedDecoder",
     "GridHead",
