@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import shared_file as shared
+from fake_nuscenes import LIDAR_CALIB, make_dataroot, quat
 
 from pointocc.data.nuscenes import (
     GENERAL_TO_16,
@@ -53,11 +54,6 @@ def rodrigues(axis, angle: float) -> np.ndarray:
     k = np.asarray(axis, float) / np.linalg.norm(axis)
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
-
-
-def quat(axis, angle: float) -> list[float]:
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    return [math.cos(angle / 2), *(math.sin(angle / 2) * k)]
 
 
 def homogeneous(rot: np.ndarray, t) -> np.ndarray:
@@ -220,149 +216,6 @@ def test_merge_sweeps_drops_close_sweep_points_and_adds_lags():
 # A fake nuScenes dataroot: 1 scene, 2 samples, each a key frame with 2 sweeps before it
 
 
-LIDAR_CALIB = {
-    "token": "cs_lidar",
-    "sensor_token": "sensor_lidar",
-    "translation": [0.94, 0.0, 1.84],
-    "rotation": quat([0.01, 0.02, 1.0], -math.pi / 2),
-    "camera_intrinsic": [],
-}
-CATEGORY_NAMES = ["vehicle.car", "static.vegetation", "noise", "flat.driveable_surface"]
-CATEGORY_16 = [4, 16, 0, 11]
-
-
-def make_dataroot(root: Path, with_lidarseg: bool = True) -> dict:
-    """Write the tables and files; return what the test needs to compute the expectations."""
-    rng = np.random.default_rng(7)
-    tables = root / "v1.0-mini"
-    tables.mkdir(parents=True)
-    # LIDAR_TOP chain in time: sw0, sw1, k0 (sample s0), sw2, sw3, k1 (sample s1).
-    chain = ["sw0", "sw1", "k0", "sw2", "sw3", "k1"]
-    stamps = {t: 1_532_402_927_000_000 + 50_000 * i for i, t in enumerate(chain)}
-    sample_of = {"sw0": "s0", "sw1": "s0", "k0": "s0", "sw2": "s1", "sw3": "s1", "k1": "s1"}
-    poses, points, sample_data = {}, {}, []
-    for i, tok in enumerate(chain):
-        poses[tok] = {
-            "token": f"ep_{tok}",
-            "timestamp": stamps[tok],
-            "translation": [600.0 + 0.7 * i, 1600.0 - 0.2 * i, 0.01 * i],
-            "rotation": quat([0.02 * i, 0.01, 1.0], 0.4 + 0.03 * i),
-        }
-        n = 30 + i
-        pts = np.c_[
-            rng.uniform(-30, 30, (n, 3)), rng.integers(0, 255, n), rng.integers(0, 32, n)
-        ].astype(np.float32)
-        pts[0, :3] = [0.3, -0.6, -1.5]  # close to the sensor
-        pts[1, :3] = [0.3, 1.5, -1.5]  # not close
-        points[tok] = pts
-        key = tok.startswith("k")
-        folder = "samples" if key else "sweeps"
-        filename = f"{folder}/LIDAR_TOP/n015__LIDAR_TOP__{stamps[tok]}.pcd.bin"
-        (root / filename).parent.mkdir(parents=True, exist_ok=True)
-        pts.tofile(root / filename)
-        sample_data.append(
-            {
-                "token": tok,
-                "sample_token": sample_of[tok],
-                "ego_pose_token": f"ep_{tok}",
-                "calibrated_sensor_token": "cs_lidar",
-                "timestamp": stamps[tok],
-                "fileformat": "pcd",
-                "is_key_frame": key,
-                "height": 0,
-                "width": 0,
-                "filename": filename,
-                "prev": chain[i - 1] if i else "",
-                "next": chain[i + 1] if i + 1 < len(chain) else "",
-            }
-        )
-    # A camera key frame of each sample, which the LiDAR source must skip.
-    for s in ("s0", "s1"):
-        sample_data.append(
-            {
-                "token": f"cam_{s}",
-                "sample_token": s,
-                "ego_pose_token": "ep_k0",
-                "calibrated_sensor_token": "cs_cam",
-                "timestamp": stamps["k0"],
-                "fileformat": "jpg",
-                "is_key_frame": True,
-                "height": 900,
-                "width": 1600,
-                "filename": f"samples/CAM_FRONT/{s}.jpg",
-                "prev": "",
-                "next": "",
-            }
-        )
-    scene_token = "scene_tok_0"
-    write = {
-        "scene": [
-            {
-                "token": scene_token,
-                "log_token": "log0",
-                "nbr_samples": 2,
-                "first_sample_token": "s0",
-                "last_sample_token": "s1",
-                "name": "scene-0061",
-                "description": "fake",
-            }
-        ],
-        "sample": [
-            {
-                "token": "s0",
-                "timestamp": stamps["k0"],
-                "prev": "",
-                "next": "s1",
-                "scene_token": scene_token,
-            },
-            {
-                "token": "s1",
-                "timestamp": stamps["k1"],
-                "prev": "s0",
-                "next": "",
-                "scene_token": scene_token,
-            },
-        ],
-        "sample_data": sample_data,
-        "ego_pose": list(poses.values()),
-        "calibrated_sensor": [
-            LIDAR_CALIB,
-            {
-                "token": "cs_cam",
-                "sensor_token": "sensor_cam",
-                "translation": [1.7, 0.0, 1.5],
-                "rotation": [0.5, -0.5, 0.5, -0.5],
-                "camera_intrinsic": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
-            },
-        ],
-        "sensor": [
-            {"token": "sensor_lidar", "channel": "LIDAR_TOP", "modality": "lidar"},
-            {"token": "sensor_cam", "channel": "CAM_FRONT", "modality": "camera"},
-        ],
-        # lidarseg indices deliberately not in name order
-        "category": [
-            {"token": f"cat{i}", "name": n, "description": "", "index": idx}
-            for i, (n, idx) in enumerate(zip(CATEGORY_NAMES, [3, 0, 2, 1]))
-        ],
-        "log": [{"token": "log0", "logfile": "n015", "vehicle": "n015", "location": "x"}],
-    }
-    labels = {}
-    if with_lidarseg:
-        lidarseg = []
-        for tok in ("k0", "k1"):
-            general = rng.integers(0, 4, len(points[tok])).astype(np.uint8)
-            filename = f"lidarseg/v1.0-mini/{tok}_lidarseg.bin"
-            (root / filename).parent.mkdir(parents=True, exist_ok=True)
-            general.tofile(root / filename)
-            lidarseg.append({"token": tok, "sample_data_token": tok, "filename": filename})
-            index_to_16 = {3: 4, 0: 16, 2: 0, 1: 11}  # from the category records above
-            labels[tok] = np.array([index_to_16[g] for g in general.tolist()], np.uint8)
-        write["lidarseg"] = lidarseg
-    for name, records in write.items():
-        (tables / f"{name}.json").write_text(json.dumps(records))
-    return dict(points=points, poses=poses, stamps=stamps, labels=labels, scene_token=scene_token)
-
-
 def expected_merge(fake: dict, key: str, sweeps: list[str]) -> np.ndarray:
     kp = matrix_from_record(fake["poses"][key])
     calib = matrix_from_record(LIDAR_CALIB)
@@ -436,6 +289,56 @@ def test_nuscenes_source_occupancy_and_errors(tmp_path):
         NuScenesSource(tmp_path / "nus", "v1.0-mini", None, occ_size=(0, 4, 4))
     with pytest.raises(SourceError, match="does not overlap the OpenOccupancy range"):
         NuScenesSource(tmp_path / "nus", "v1.0-mini", None, occ_range=(60, 0, 0, 70, 10, 3))
+
+
+def test_nuscenes_source_panoptic_labels_and_instances(tmp_path):
+    """Panoptic labels (class * 1000 + instance): the semantics go through the same category
+    mapping as lidarseg; instances are per key-frame point, 0 on merged sweep points. A release
+    with panoptic labels only uses them for the semantics without being asked."""
+    fake = make_dataroot(tmp_path / "both", with_lidarseg=True, with_panoptic=True)
+    src = NuScenesSource(tmp_path / "both", "v1.0-mini", None, sweeps=2, panoptic=True)
+    for i, tok in enumerate(("k0", "k1")):
+        frame = src[i]
+        n_key = len(fake["points"][tok])
+        labels, instances = fake["panoptic"][tok]
+        np.testing.assert_array_equal(frame.point_labels[:n_key], labels)
+        np.testing.assert_array_equal(frame.point_instances[:n_key], instances)
+        assert frame.point_instances.dtype == np.uint16
+        assert len(frame.points) > n_key and not frame.point_instances[n_key:].any()
+        assert set(np.unique(frame.point_labels[:n_key][instances > 0]).tolist()) <= {4}
+    lidarseg = NuScenesSource(tmp_path / "both", "v1.0-mini", None)  # lidarseg preferred
+    np.testing.assert_array_equal(lidarseg[1].point_labels, fake["labels"]["k1"])
+    assert lidarseg[1].point_instances is None
+
+    only = make_dataroot(tmp_path / "only", with_lidarseg=False, with_panoptic=True)
+    src = NuScenesSource(tmp_path / "only", "v1.0-mini", None)
+    assert src.has_lidarseg and src[0].point_instances is None
+    np.testing.assert_array_equal(src[0].point_labels, only["labels"]["k0"])
+
+    make_dataroot(tmp_path / "none", with_lidarseg=True)
+    with pytest.raises(SourceError, match="panoptic=True but .* has no panoptic.json"):
+        NuScenesSource(tmp_path / "none", "v1.0-mini", None, panoptic=True)
+    bad = tmp_path / "only" / "panoptic" / "v1.0-mini" / "k1_panoptic.npz"
+    np.savez(bad, labels=np.zeros(3, np.uint16))
+    with pytest.raises(SourceError, match="expected key 'data'"):
+        src[1]
+
+
+def test_nuscenes_source_devkit_tables_need_the_devkit(tmp_path):
+    """devkit=True reads the tables through the nuscenes-devkit (cross-checked against it by
+    tests/devkit_crosscheck.py in CI's devkit environment); without it, a clear error."""
+    try:
+        import nuscenes  # noqa: F401
+    except ImportError:
+        make_dataroot(tmp_path)
+        with pytest.raises(SourceError, match="needs the nuscenes-devkit"):
+            NuScenesSource(tmp_path, "v1.0-mini", None, devkit=True)
+        with pytest.raises(SourceError, match="needs the nuscenes-devkit"):
+            open_source(f"nuscenes-devkit:{tmp_path}:v1.0-mini", get_config("nano-seg"), "val")
+    else:
+        fake = make_dataroot(tmp_path)
+        src = NuScenesSource(tmp_path, "v1.0-mini", None, devkit=True)
+        np.testing.assert_array_equal(src[0].point_labels, fake["labels"]["k0"])
 
 
 def test_open_source_nuscenes(tmp_path):

@@ -1,8 +1,12 @@
 """nuScenes readers: lidarseg / panoptic labels, OpenOccupancy ground truth, multi-sweep merging.
 
-The helpers are numpy only. `NuScenesSource` reads the nuScenes json tables (the v1.0-* folders)
-directly with `json`, so it needs neither the nuscenes-devkit nor its dependencies; the devkit is
-only used, when it is importable, to resolve the official trainval / test scene splits.
+The helpers are numpy only. `NuScenesSource` reads its tables either through the official
+nuscenes-devkit (`devkit=True`: its `NuScenes` database object, the field's reference reader,
+which loads every table and needs numpy < 2, OpenCV and matplotlib) or, by default, straight from
+the json files of the v1.0-* folder (only the tables it needs, no extra dependency). Both give the
+same frames (`tests/devkit_crosscheck.py` checks frames, merged sweeps and labels against the
+devkit's own LidarPointCloud.from_file_multisweep and label tables). The devkit also resolves the
+official trainval / test scene splits when it is importable.
 
 Conventions (nuScenes):
     - point files `.pcd.bin`: float32 x 5 (x, y, z, intensity 0..255, ring 0..31) (LiDAR frame);
@@ -218,10 +222,7 @@ def panoptic_semantic(npz: str | Path | Mapping[str, np.ndarray] | np.ndarray) -
         uint8 [N], general class indices (feed to `lidarseg_16_from_general`).
     """
     if isinstance(npz, (str, Path)):
-        with np.load(npz) as f:
-            if "data" not in f:
-                raise ValueError(f"{npz}: expected key 'data' in a panoptic npz, found {f.files}")
-            data = f["data"]
+        data = read_panoptic(npz)
     elif isinstance(npz, np.ndarray):
         data = npz
     else:
@@ -235,6 +236,14 @@ def panoptic_semantic(npz: str | Path | Mapping[str, np.ndarray] | np.ndarray) -
     if semantic.size and semantic.max() > 255:
         raise ValueError(f"panoptic class {int(semantic.max())} does not fit a general class id")
     return semantic.astype(np.uint8)
+
+
+def read_panoptic(path: str | Path) -> np.ndarray:
+    """The uint16 [N] `data` array (class * 1000 + instance) of a `_panoptic.npz` file."""
+    with np.load(path) as f:
+        if "data" not in f:
+            raise ValueError(f"{path}: expected key 'data' in a panoptic npz, found {f.files}")
+        return f["data"]
 
 
 def panoptic_instance(npz_data: np.ndarray) -> np.ndarray:
@@ -573,6 +582,31 @@ def _load_table(folder: Path, name: str, required: bool = True) -> list[dict[str
         return json.load(f)
 
 
+def _devkit_tables(dataroot: Path, version: str):
+    """A table loader backed by the nuscenes-devkit's `NuScenes` object (same records, plus the
+    devkit's reverse-index fields)."""
+    try:
+        from nuscenes.nuscenes import NuScenes
+    except ImportError as e:
+        raise SourceError(
+            f"devkit=True needs the nuscenes-devkit, which could not be imported ({e}); install "
+            "it (pip install nuscenes-devkit; it requires numpy < 2) or read the json tables "
+            "directly (devkit=False, the `nuscenes:` source)"
+        ) from e
+    try:
+        nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except (AssertionError, OSError, KeyError) as e:
+        raise SourceError(f"nuscenes-devkit could not load {dataroot}/{version}: {e}") from e
+
+    def load(_folder: Path, name: str, required: bool = True) -> list[dict[str, Any]] | None:
+        records = getattr(nusc, name, None)
+        if records is None and required:
+            raise SourceError(f"nuscenes-devkit loaded no {name!r} table from {dataroot}")
+        return records
+
+    return load
+
+
 def _by_token(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return {r["token"]: r for r in records}
 
@@ -651,8 +685,11 @@ class NuScenesSource(Sequence):
           LIDAR_TOP sweeps (following `prev`, across key frames, as the devkit and mmdet3d do),
           merged into the key LiDAR frame by `merge_sweeps`: the fifth column is the time lag in
           seconds, 0 for key-frame points.
-        - point_labels: uint8 [N] 16-class ids from lidarseg (sweep points 0 = ignore), or None
-          when the release has no lidarseg labels.
+        - point_labels: uint8 [N] 16-class ids from lidarseg, or from panoptic where the release
+          has panoptic labels only or `panoptic=True` (sweep points 0 = ignore); None when the
+          release has neither.
+        - point_instances: with `panoptic=True`, uint16 [N] nuScenes-panoptic instance ids (0
+          for stuff classes and sweep points); otherwise None.
         - occupancy: uint8 `occ_size` from OpenOccupancy (`<occupancy_root>/scene_<scene token>/
           occupancy/<lidar token>.npy`), or None without `occupancy_root`. On the native grid
           (`OPENOCCUPANCY_SIZE` over `OPENOCCUPANCY_RANGE`) by `openoccupancy_dense`, on any
@@ -668,6 +705,9 @@ class NuScenesSource(Sequence):
         occ_size: the occupancy grid size [X, Y, Z] of the frames (a config's occ_size).
         occ_range: the occupancy grid range (x_min, y_min, z_min, x_max, y_max, z_max) of the
             frames (a config's occ_range); it must overlap `OPENOCCUPANCY_RANGE`.
+        panoptic: read the nuScenes-panoptic labels (panoptic.json, `_panoptic.npz` files of
+            class * 1000 + instance) for the semantics and the instances.
+        devkit: read the tables through the nuscenes-devkit instead of the json files.
     """
 
     def __init__(
@@ -679,6 +719,8 @@ class NuScenesSource(Sequence):
         occupancy_root: str | Path | None = None,
         occ_size: tuple[int, int, int] = OPENOCCUPANCY_SIZE,
         occ_range: tuple[float, float, float, float, float, float] = OPENOCCUPANCY_RANGE,
+        panoptic: bool = False,
+        devkit: bool = False,
     ):
         self.dataroot = Path(dataroot)
         self.version = version
@@ -692,12 +734,13 @@ class NuScenesSource(Sequence):
         table_dir = self.dataroot / version
         if not table_dir.is_dir():
             raise SourceError(f"nuScenes tables {table_dir} not found (dataroot/version)")
+        load = _devkit_tables(self.dataroot, version) if devkit else _load_table
 
-        scenes = _load_table(table_dir, "scene")
+        scenes = load(table_dir, "scene")
         self.scene_names = {s["token"]: s["name"] for s in scenes}
-        samples = _by_token(_load_table(table_dir, "sample"))
-        sensors = _by_token(_load_table(table_dir, "sensor"))
-        calibs = _by_token(_load_table(table_dir, "calibrated_sensor"))
+        samples = _by_token(load(table_dir, "sample"))
+        sensors = _by_token(load(table_dir, "sensor"))
+        calibs = _by_token(load(table_dir, "calibrated_sensor"))
         lidar_calibs = {
             t: c
             for t, c in calibs.items()
@@ -706,23 +749,28 @@ class NuScenesSource(Sequence):
         self.calibs = lidar_calibs
         self.sample_data = {
             r["token"]: r
-            for r in _load_table(table_dir, "sample_data")
+            for r in load(table_dir, "sample_data")
             if r["calibrated_sensor_token"] in lidar_calibs
         }
         needed = {r["ego_pose_token"] for r in self.sample_data.values()}
-        self.poses = {
-            r["token"]: r for r in _load_table(table_dir, "ego_pose") if r["token"] in needed
-        }
+        self.poses = {r["token"]: r for r in load(table_dir, "ego_pose") if r["token"] in needed}
         key_of_sample = {
             r["sample_token"]: t for t, r in self.sample_data.items() if r["is_key_frame"]
         }
 
-        self.lidarseg: dict[str, str] | None = None
+        self.lidarseg: dict[str, str] | None = None  # key frame token -> label file
+        self.label_kind = "lidarseg"
         self.label_table: np.ndarray | None = None
-        lidarseg = _load_table(table_dir, "lidarseg", required=False)
-        if lidarseg is not None:
-            self.lidarseg = {r["sample_data_token"]: r["filename"] for r in lidarseg}
-            self.label_table = _mapping_table(_load_table(table_dir, "category"))
+        records = None if panoptic else load(table_dir, "lidarseg", required=False)
+        if records is None:
+            records = load(table_dir, "panoptic", required=False)
+            self.label_kind = "panoptic"
+            if panoptic and records is None:
+                raise SourceError(f"panoptic=True but {table_dir} has no panoptic.json")
+        if records is not None:
+            self.lidarseg = {r["sample_data_token"]: r["filename"] for r in records}
+            self.label_table = _mapping_table(load(table_dir, "category"))
+        self.with_instances = panoptic
 
         wanted = split_scene_names(split, version, table_dir)
         by_name = {s["name"]: s for s in scenes}
@@ -746,7 +794,7 @@ class NuScenesSource(Sequence):
 
     @property
     def has_lidarseg(self) -> bool:
-        """Whether the release carries lidarseg labels (lidarseg.json)."""
+        """Whether the frames carry per-point labels (lidarseg.json, or panoptic.json)."""
         return self.lidarseg is not None
 
     def __len__(self) -> int:
@@ -774,19 +822,29 @@ class NuScenesSource(Sequence):
                 prev = psd["prev"]
             points = merge_sweeps(points, sweeps, key_calib=calib, key_pose=pose)
 
-        labels = None
+        labels = instances = None
         if self.lidarseg is not None:
             if token not in self.lidarseg:
-                raise SourceError(f"key frame {token} has no lidarseg.json entry")
-            general = read_lidarseg(self.dataroot / self.lidarseg[token])
+                raise SourceError(f"key frame {token} has no {self.label_kind}.json entry")
+            path = self.dataroot / self.lidarseg[token]
+            if self.label_kind == "panoptic":
+                try:
+                    data = read_panoptic(path)
+                except (OSError, ValueError) as e:
+                    raise SourceError(f"{path}: not a readable panoptic npz ({e})") from e
+                general = panoptic_semantic(data)
+            else:
+                general = read_lidarseg(path)
             if len(general) != n_key:
-                raise SourceError(
-                    f"{self.lidarseg[token]} has {len(general)} labels for {n_key} points"
-                )
+                raise SourceError(f"{path} has {len(general)} labels for {n_key} points")
             labels = np.zeros(len(points), np.uint8)
             labels[:n_key] = self._map(general)
+            if self.with_instances:
+                instances = np.zeros(len(points), np.uint16)
+                instances[:n_key] = panoptic_instance(data)
 
-        return Frame(token, points, labels, self._read_occupancy(token, scene_token))
+        occupancy = self._read_occupancy(token, scene_token)
+        return Frame(token, points, labels, occupancy, point_instances=instances)
 
     def _checked_grid(
         self, occ_size: Sequence[int], occ_range: Sequence[float]

@@ -14,7 +14,10 @@
                               with the OpenOccupancy ground truth under OCCROOT (required,
                               OCCROOT/scene_<scene token>/occupancy/<lidar token>.npy),
                               resampled onto the config's occ_size / occ_range when they differ
-                              from OpenOccupancy's 512 x 512 x 40 grid
+                              from OpenOccupancy's 512 x 512 x 40 grid. Labels from lidarseg,
+                              or from panoptic where a release has only that
+    nuscenes-devkit:DATAROOT[:VERSION[:OCCROOT]]
+                              the same frames, the tables read through the nuscenes-devkit
     occ3d:DATAROOT:VERSION:OCC3DROOT
                               the frames of nuscenes: (VERSION empty = v1.0-trainval), for
                               occupancy configs only: key frame + 10 earlier sweeps, with the
@@ -59,12 +62,14 @@ class Frame:
         points: float32 [N, 4] or [N, 5].
         point_labels: uint8 [N], 16-class ids, 0 = ignore; or None.
         occupancy: uint8 [X, Y, Z] (config.occ_size), 0 = empty, 255 = ignore; or None.
+        point_instances: uint16 [N] instance ids (0 = none), where the source has them; or None.
     """
 
     name: str
     points: np.ndarray
     point_labels: np.ndarray | None = None
     occupancy: np.ndarray | None = None
+    point_instances: np.ndarray | None = None
 
 
 class SyntheticSource(Sequence):
@@ -149,9 +154,10 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
                 f"nano-seg), not {config.name!r}"
             )
         return FolderSource(path, pattern or "*")
-    if kind == "nuscenes":
+    if kind in ("nuscenes", "nuscenes-devkit"):
         from .nuscenes import NuScenesSource
 
+        devkit = kind == "nuscenes-devkit"
         dataroot, _, rest = rest.partition(":")
         version, _, occ_root = rest.partition(":")
         if not dataroot:
@@ -160,11 +166,11 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
         if config.task == "seg":
             if occ_root:
                 raise SourceError(f"{spec}: OCCROOT is for occupancy configs, not {config.name!r}")
-            source = NuScenesSource(dataroot, version, split, sweeps=0)
+            source = NuScenesSource(dataroot, version, split, sweeps=0, devkit=devkit)
             if not source.has_lidarseg:
                 raise SourceError(
-                    f"{dataroot}/{version} has no lidarseg.json: segmentation needs the "
-                    "nuScenes-lidarseg labels"
+                    f"{dataroot}/{version} has no lidarseg.json or panoptic.json: segmentation "
+                    "needs the nuScenes-lidarseg (or panoptic) labels"
                 )
             return source
         if not occ_root:
@@ -180,6 +186,7 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
             occupancy_root=occ_root,
             occ_size=config.occ_size,
             occ_range=config.occ_range,
+            devkit=devkit,
         )
     if kind == "occ3d":
         return _open_occ3d(spec, rest, config, split)
