@@ -126,8 +126,12 @@ def test_deployed_point_mlp_keeps_the_batch_statistics(n):
     assert torch.equal(ours[n:], ours[:1].expand(len(ours) - n, -1))
 
 
-@pytest.mark.parametrize("name", ["nano-occ", "occ-t"])
-def test_deployed_swin_equals_the_faithful_one(name):
+@pytest.mark.parametrize(
+    "name,hw", [("nano-occ", (45, 30)), ("occ-t", (45, 30)), ("occ-t", (14, 21))]
+)
+def test_deployed_swin_equals_the_faithful_one(name, hw):
+    """The rewrites (GELU, split q/k/v, window gathers) against the faithful Swin, on a plane that
+    needs padding at every stage and on one whose stage 0 is whole windows."""
     config = get_config(name)
     torch.manual_seed(1)
     model = PointOcc(config).eval()
@@ -138,7 +142,7 @@ def test_deployed_swin_equals_the_faithful_one(name):
     swin = deploy_swin(model.lidar_backbone)
     assert not any(isinstance(m, torch.nn.GELU) for m in swin.modules())
     assert any(isinstance(m, torch.nn.GELU) for m in model.lidar_backbone.modules())  # untouched
-    x = torch.randn(1, config.point_channels, 45, 30)
+    x = torch.randn(1, config.point_channels, *hw)
     with torch.no_grad():
         for a, b in zip(swin(x), model.lidar_backbone(x)):
             assert rel(a, b) < REL
@@ -174,3 +178,22 @@ def test_deployed_heads_equal_the_faithful_head(name):
             coarse = model.occupancy_logits(tpv)  # (classes, X, Y, Z)
             ours = grid.permute(2, 0, 1).reshape(coarse.shape)
             assert rel(ours, coarse) < REL
+
+
+@pytest.mark.parametrize("h,w,shift", [(7, 7, 0), (9, 16, 0), (9, 16, 3), (14, 21, 3)])
+def test_window_order_tables_are_swins_partition(h, w, shift):
+    """`window_order`'s gathers equal pad + roll + window_partition (with the zero token in the
+    padding), and gathering back inverts them on every real token and head."""
+    from pointocc.model.deploy import window_order
+    from pointocc.model.swin import window_partition
+
+    heads, window = 3, 7
+    into, back, nw = window_order(h, w, window, shift, heads)
+    x = torch.randn(1, h, w, heads * 2)
+    padded = F.pad(x, (0, 0, 0, (-w) % window, 0, (-h) % window))
+    rolled = torch.roll(padded, (-shift, -shift), (1, 2))
+    ref = window_partition(rolled, window)  # (nW, N, C)
+    ref = ref.reshape(nw, window * window, heads, 2).transpose(1, 2)  # (nW, heads, N, d)
+    rows = torch.cat([x.reshape(h * w, -1), torch.zeros(1, heads * 2)]).reshape(-1, 2)
+    assert torch.equal(rows[into].reshape(ref.shape), ref)
+    assert torch.equal(ref.reshape(-1, 2)[back].reshape(1, h * w, -1), x.reshape(1, h * w, -1))

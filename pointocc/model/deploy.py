@@ -19,7 +19,9 @@ hold weights derived from a trained `PointOcc` and give its logits up to float r
   x * (1 + erf(x / sqrt 2)) * 0.5, the form onnxruntime fuses into one vectorised Gelu kernel
   (torch's own gelu exports as five elementwise operators that it does not fuse, 10x slower), and
   the attention's qkv Linear is split into q, k and v Linears with the 1/sqrt(d) scale folded into
-  q's weights: no Split of the qkv tensor, no scaling pass.
+  q's weights: no Split of the qkv tensor, no scaling pass. Tokens go into (shifted, padded)
+  windows and back by two precomputed gathers per block (`WindowOrderMSA`) instead of pad, roll,
+  partition, per-head transposes, reverse, roll and crop.
 - The projector pools by a tree of duplicate-free gathers and maxima instead of a scatter-max
   (`pointocc_runtime.pooling`): the same maxima, bitwise, on every onnxruntime thread count.
 - Its point MLP (`DeployPointMLP`) takes the same two-level batch statistics without copying a
@@ -37,7 +39,9 @@ from __future__ import annotations
 
 import copy
 import math
+from functools import lru_cache
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -48,7 +52,7 @@ from pointocc_runtime.sampling import grid_tables
 from .head import TPVHead
 from .neck import FPN
 from .projector import STAT_BLOCK, BatchStatNorm, Projector
-from .swin import FFN, Swin, WindowMSA
+from .swin import FFN, ShiftWindowMSA, Swin, shift_mask
 
 
 def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
@@ -87,12 +91,52 @@ class ErfGELU(nn.Module):
         return (x * (1.0 + torch.erf(x / math.sqrt(2.0)))) * 0.5
 
 
-class SplitWindowMSA(nn.Module):
-    """`swin.WindowMSA` with separate q, k, v Linears (scale folded into q) and its relative
-    position bias gathered once, as a (1, heads, N, N) constant."""
+@lru_cache(maxsize=64)
+def window_order(
+    height: int, width: int, window: int, shift: int, heads: int
+) -> tuple[Tensor, Tensor, int]:
+    """Gather tables between token order and per-head window order for one window partition.
 
-    def __init__(self, msa: WindowMSA):
+    Rows are (token, head) pairs of a (H*W + 1, C) map viewed as ((H*W + 1) * heads, C / heads),
+    token H*W being a zero token (the partition's padding). The partition is Swin's: pad right
+    and bottom to whole windows, roll by (-shift, -shift), windows row-major, tokens row-major.
+
+    Returns:
+        into: int64 [nW * heads * window^2], row of each (window, head, slot);
+        back: int64 [H * W * heads], (window, head, slot) position of each (token, head) row;
+        nW: the number of windows.
+    """
+    hp, wp = height + (-height) % window, width + (-width) % window
+    token = np.full((hp, wp), height * width, np.int64)  # padding -> the zero token
+    token[:height, :width] = np.arange(height * width).reshape(height, width)
+    token = np.roll(token, (-shift, -shift), (0, 1))
+    n = window * window
+    slots = token.reshape(hp // window, window, wp // window, window).transpose(0, 2, 1, 3)
+    slots = slots.reshape(-1, n)  # (nW, N) token of each slot
+    nw = len(slots)
+    head = np.arange(heads)
+    into = slots[:, None, :] * heads + head[None, :, None]  # (nW, heads, N)
+    real = slots < height * width
+    win, slot = np.nonzero(real)
+    back = np.empty((height * width, heads), np.int64)
+    back[slots[win, slot]] = (win[:, None] * heads + head[None, :]) * n + slot[:, None]
+    return torch.from_numpy(into.reshape(-1)), torch.from_numpy(back.reshape(-1)), nw
+
+
+class WindowOrderMSA(nn.Module):
+    """`swin.ShiftWindowMSA` by gathers, with separate q, k, v Linears (the 1/sqrt(d) scale folded
+    into q) and the relative position bias gathered once into a (1, heads, N, N) constant.
+
+    q, k and v are computed on the tokens plus one zero token (every padded slot's input),
+    gathered straight into (windows, heads, slots, head_dim), and the attention output is
+    gathered back into token order before the output projection (a per-token Linear, so padded
+    slots are never projected).
+    """
+
+    def __init__(self, shifted: ShiftWindowMSA):
         super().__init__()
+        self.window, self.shift = shifted.window, shifted.shift
+        msa = shifted.w_msa
         dims = msa.proj.in_features
         w, b = msa.qkv.weight.detach(), msa.qkv.bias.detach()
         self.q, self.k, self.v = (nn.Linear(dims, dims) for _ in range(3))
@@ -108,19 +152,28 @@ class SplitWindowMSA(nn.Module):
         bias = table[msa.relative_position_index.reshape(-1)].reshape(n, n, -1)
         self.register_buffer("bias", bias.permute(2, 0, 1).unsqueeze(0).contiguous())
 
-    def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
-        """x (B * nW, N, C), mask (nW, N, N) or None -> (B * nW, N, C)."""
-        bw, n, c = x.shape
-        split = (bw, n, self.heads, c // self.heads)
-        q = self.q(x).reshape(split).transpose(1, 2)  # (B*nW, heads, N, head_dim)
-        k = self.k(x).reshape(split).permute(0, 2, 3, 1)  # (B*nW, heads, head_dim, N)
-        v = self.v(x).reshape(split).transpose(1, 2)
-        attn = q @ k + self.bias  # (B*nW, heads, N, N)
-        if mask is not None:
-            nw = mask.shape[0]
-            attn = attn.reshape(bw // nw, nw, self.heads, n, n) + mask.unsqueeze(1).unsqueeze(0)
-            attn = attn.reshape(bw, self.heads, n, n)
-        out = (attn.softmax(dim=-1) @ v).transpose(1, 2).reshape(bw, n, c)
+    def forward(self, x: Tensor, hw: tuple[int, int]) -> Tensor:
+        """x (1, H*W, C), already normalised -> (1, H*W, C)."""
+        b, tokens, c = x.shape
+        if b != 1:
+            raise ValueError(f"the deployed backbone runs one plane at a time, got batch {b}")
+        h, w = hw
+        heads, ws = self.heads, self.window
+        d, n = c // heads, ws * ws
+        into, back, nw = window_order(h, w, ws, self.shift, heads)
+        rows = torch.cat([x[0], x.new_zeros(1, c)])  # (H*W + 1, C), the zero token last
+
+        def windows(linear: nn.Module) -> Tensor:
+            return linear(rows).reshape(-1, d)[into].reshape(nw, heads, n, d)
+
+        q, k, v = windows(self.q), windows(self.k), windows(self.v)
+        attn = q @ k.transpose(-2, -1) + self.bias  # (nW, heads, N, N)
+        if self.shift:
+            hp, wp = h + (-h) % ws, w + (-w) % ws
+            mask = shift_mask(hp, wp, ws, self.shift).to(x.device, x.dtype)  # (nW, N, N)
+            attn = attn + mask.unsqueeze(1)
+        out = attn.softmax(dim=-1) @ v  # (nW, heads, N, d)
+        out = out.reshape(-1, d)[back].reshape(1, tokens, c)
         return self.proj(out)
 
 
@@ -148,8 +201,8 @@ def deploy_swin(backbone: Swin) -> Swin:
         if isinstance(module, FFN):
             module.layers[0][1] = ErfGELU()
         for name, child in module.named_children():
-            if isinstance(child, WindowMSA):
-                setattr(module, name, SplitWindowMSA(child))
+            if isinstance(child, ShiftWindowMSA):
+                setattr(module, name, WindowOrderMSA(child))
     for module in list(out.modules()):
         for name, child in module.named_children():
             if isinstance(child, nn.Linear):
@@ -347,4 +400,5 @@ __all__ = [
     "PointHead",
     "softplus",
     "tap_sum",
+    "window_order",
 ]
