@@ -59,6 +59,7 @@ class Pipeline:
         self, model: ModelDir, threads: int | None = None, providers: list[str] | None = None
     ):
         self.model = model
+        self.threads = threads
         self.config: PointOccConfig = model.config
         self.sessions = {
             name: GraphSession(
@@ -185,5 +186,5 @@ class Pipeline:
         if self.config.occ_coarse_ratio != 2:
             raise ValueError("the streamed upsampling supports occ_coarse_ratio = 2 only")
         coarse = self.occupancy_logits(points)
-        labels = self._timed("upsample", lambda: occupancy_argmax(coarse))
+        labels = self._timed("upsample", lambda: occupancy_argmax(coarse, threads=self.threads))
         return (labels, coarse) if return_coarse else labels

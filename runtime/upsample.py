@@ -19,7 +19,9 @@ and copies the block's class elsewhere: exact, and most blocks of a real scene a
 from __future__ import annotations
 
 import itertools
+import os
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -60,11 +62,15 @@ def _axis_taps(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return block, np.clip(block - 1, 0, n - 1), np.minimum(block, n - 1), first
 
 
-def occupancy_argmax(coarse: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
+def occupancy_argmax(
+    coarse: np.ndarray, chunk: int = 1 << 16, threads: int | None = None
+) -> np.ndarray:
     """Coarse logits (K, X, Y, Z) -> uint8 labels (2X, 2Y, 2Z) of the x2 trilinear upsampling.
 
     Fastest when the logits lie channel-last in memory ((K, X, Y, Z) as a transposed view of an
-    (X, Y, Z, K) array, as the pipeline's grid head writes them).
+    (X, Y, Z, K) array, as the pipeline's grid head writes them). The mixed blocks' voxels are
+    interpolated `chunk` at a time on `threads` threads (default: one per CPU; numpy releases
+    the GIL), each chunk writing its own voxels.
     """
     cl = np.ascontiguousarray(np.moveaxis(coarse, 0, -1))  # (X, Y, Z, K), no copy if already
     size = cl.shape[:3]
@@ -81,7 +87,8 @@ def occupancy_argmax(coarse: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
     fine = np.unravel_index(mixed, out.shape)
     flat, rows = out.reshape(-1), cl.reshape(-1, cl.shape[3])  # rows: (X*Y*Z, K)
     strides = (size[1] * size[2], size[2], 1)
-    for a in range(0, len(mixed), chunk):
+
+    def interpolate(a: int) -> None:
         part = [f[a : a + chunk] for f in fine]
         # per axis, the two (flat offset, weight) taps of each voxel
         axes = [
@@ -92,4 +99,13 @@ def occupancy_argmax(coarse: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
         for (ox, wx), (oy, wy), (oz, wz) in itertools.product(*axes):
             acc = acc + rows.take(ox + oy + oz, axis=0) * (wx * wy * wz)[:, None]  # (n, K)
         flat[mixed[a : a + chunk]] = acc.argmax(1)
+
+    starts = range(0, len(mixed), chunk)
+    workers = threads or os.cpu_count() or 1
+    if workers > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(min(workers, len(starts))) as pool:
+            list(pool.map(interpolate, starts))
+    else:
+        for a in starts:
+            interpolate(a)
     return out

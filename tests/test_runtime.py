@@ -50,7 +50,8 @@ def test_numpy_streamed_upsampling_matches_torch_trilinear(slab):
     fine = np.concatenate([parts[k] for k in sorted(parts)], axis=1)
     assert fine.shape == ref.shape
     assert np.abs(fine - ref).max() < 1e-5
-    labels = occupancy_argmax(coarse, slab)
+    labels = occupancy_argmax(coarse, slab, threads=2)  # chunks of `slab` voxels on 2 threads
+    assert np.array_equal(occupancy_argmax(coarse, slab, threads=1), labels)
     top2 = np.sort(ref, axis=0)[-2:]
     clear = (top2[1] - top2[0]) > 1e-4
     assert np.array_equal(labels[clear], ref.argmax(0)[clear])
