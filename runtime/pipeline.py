@@ -21,7 +21,7 @@ from .session import GraphSession
 from .upsample import occupancy_argmax
 
 #: onnxruntime memory arena per graph (see `GraphSession`).
-ARENA = {"projector": "shrink", "backbone": "off", "head": "keep", "grid_head": "keep"}
+ARENA = {"projector": "shrink", "backbone": "shrink", "head": "keep", "grid_head": "keep"}
 
 
 def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:

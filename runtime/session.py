@@ -38,11 +38,13 @@ class GraphSession:
         options.inter_op_num_threads = 1
         # onnxruntime's CPU arena reuses memory instead of mapping fresh pages for every large
         # temporary (without it the same grid head took 2 s or 12 s in two processes, depending
-        # on malloc's history), but keeps its peak reserved: "keep" for the heads, called
-        # hundreds of times per frame with tens of MB; "shrink" (arena released at the end of
-        # each run) for the projector; "off" for the backbone, whose peak would otherwise stay
-        # reserved beside the next stage's (5.3 GB instead of 3.0 GB for the paper occupancy
-        # model, measured with the arena on everywhere).
+        # on malloc's history, and a Gelu over 66M values 2-3x longer: page faults), but keeps
+        # its peak reserved: "keep" for the heads, called hundreds of times per frame with tens
+        # of MB; "shrink" (arena released at the end of each run) for the projector and the
+        # backbone, whose peak would otherwise stay reserved beside the next stage's (5.3 GB
+        # instead of 3.0 GB for the paper occupancy model with the arena kept everywhere; with
+        # "shrink" the pipeline peaks at 2.4 GB, and the backbone runs 8-9% faster than with
+        # no arena).
         if arena not in ARENA_MODES:
             raise ValueError(f"arena must be one of {ARENA_MODES}, got {arena!r}")
         options.enable_cpu_mem_arena = arena != "off"
