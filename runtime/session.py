@@ -43,7 +43,7 @@ class GraphSession:
         # of MB; "shrink" (arena released at the end of each run) for the projector and the
         # backbone, whose peak would otherwise stay reserved beside the next stage's (5.3 GB
         # instead of 3.0 GB for the paper occupancy model with the arena kept everywhere; with
-        # "shrink" the pipeline peaks at 2.4 GB, and the backbone runs 8-9% faster than with
+        # "shrink" `pointocc infer` peaks at 2.0-2.4 GB, and the backbone runs 8-9% faster than with
         # no arena).
         if arena not in ARENA_MODES:
             raise ValueError(f"arena must be one of {ARENA_MODES}, got {arena!r}")
