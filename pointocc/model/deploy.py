@@ -161,6 +161,7 @@ class WindowOrderMSA(nn.Module):
         heads, ws = self.heads, self.window
         d, n = c // heads, ws * ws
         into, back, nw = window_order(h, w, ws, self.shift, heads)
+        into, back = into.to(x.device), back.to(x.device)
         rows = torch.cat([x[0], x.new_zeros(1, c)])  # (H*W + 1, C), the zero token last
 
         def windows(linear: nn.Module) -> Tensor:
