@@ -19,9 +19,9 @@ hold weights derived from a trained `PointOcc` and give its logits up to float r
   x * (1 + erf(x / sqrt 2)) * 0.5, the form onnxruntime fuses into one vectorised Gelu kernel
   (torch's own gelu exports as five elementwise operators that it does not fuse, 10x slower), and
   the attention's qkv Linear is split into q, k and v Linears with the 1/sqrt(d) scale folded into
-  q's weights: no Split of the qkv tensor, no scaling pass. Tokens go into (shifted, padded)
-  windows and back by two precomputed gathers per block (`WindowOrderMSA`) instead of pad, roll,
-  partition, per-head transposes, reverse, roll and crop.
+  q's weights: no Split of the qkv tensor, no scaling pass. q, k and v enter their (shifted,
+  padded) windows by one precomputed gather each and the output returns by one more
+  (`WindowOrderMSA`), instead of pad, roll, partition, per-head transposes, reverse, roll and crop.
 - The projector pools by a tree of duplicate-free gathers and maxima instead of a scatter-max
   (`pointocc_runtime.pooling`): the same maxima, bitwise, on every onnxruntime thread count.
 - Its point MLP (`DeployPointMLP`) takes the same two-level batch statistics without copying a
@@ -232,6 +232,14 @@ class DeployPointMLP(nn.Module):
     def __init__(self, mlp: nn.Sequential):
         super().__init__()
         self.layers = nn.ModuleList(mlp)
+        # (layer, the BatchStatNorm right after it or None), a norm merged into its Linear
+        layers, self.steps = list(mlp), []
+        for i, layer in enumerate(layers):
+            after = layers[i + 1] if i + 1 < len(layers) else None
+            if isinstance(layer, BatchStatNorm) and self.steps and self.steps[-1][1] is layer:
+                continue
+            merged = isinstance(layer, nn.Linear) and isinstance(after, BatchStatNorm)
+            self.steps.append((layer, after if merged else None))
 
     @staticmethod
     def _normalise(centred: Tensor, norm: BatchStatNorm, n: int, mask: Tensor) -> Tensor:
@@ -246,22 +254,16 @@ class DeployPointMLP(nn.Module):
         pad = (STAT_BLOCK - n % STAT_BLOCK) % STAT_BLOCK
         x = torch.cat([features, features[:1].expand(pad, features.shape[1])])  # (N + pad, F)
         mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
-        layers = list(self.layers)
-        i = 0
-        while i < len(layers):
-            layer = layers[i]
-            norm = layers[i + 1] if i + 1 < len(layers) else None
+        for layer, norm in self.steps:
             if isinstance(layer, BatchStatNorm):
                 mean = padded_sum(x, mask) / n
                 x = self._normalise(x - mean, layer, n, mask)
-            elif isinstance(layer, nn.Linear) and isinstance(norm, BatchStatNorm):
+            elif norm is not None:
                 mean = padded_sum(x, mask) / n  # (C_in,) mean of the Linear's input
                 centred = F.linear(x, layer.weight, -(mean @ layer.weight.t()))  # y - mean(y)
                 x = self._normalise(centred, norm, n, mask)
-                i += 1
             else:
                 x = layer(x)
-            i += 1
         return x
 
 
