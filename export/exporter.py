@@ -35,7 +35,7 @@ from .checks import check_graph
 from .flops import backbone_macs
 from .graphs import export_graph
 from .parity import graph_parity, torch_reference
-from .quantize import PRECISIONS, QUANTISED_GRAPHS, quantise_graph
+from .quantize import BACKBONE_POINTWISE, PRECISIONS, QUANTISED_GRAPHS, quantise_graph
 from .weights import fingerprint
 
 #: opset 18: the first with ScatterElements(reduction="max") (the projector's pooling), and
@@ -146,7 +146,7 @@ def _export_into(
     names = graph_names(config)
     points = toy_sweep(EXAMPLE_POINTS, seed=0) if points is None else points
     prepared = prepare_points(points, config)
-    graphs = model.graphs()
+    graphs = model.graphs(pointwise=BACKBONE_POINTWISE[precision])
     examples = graph_examples(graphs, config, prepared, chunk, grid_chunk, static_head)
     metadata = {
         "pointocc.format": FORMAT,

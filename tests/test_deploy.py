@@ -9,8 +9,16 @@ import torch
 import torch.nn.functional as F
 
 from pointocc.model import PointOcc, projector_inputs
-from pointocc.model.deploy import DeployPointMLP, ErfGELU, deploy_swin, softplus
+from pointocc.model.deploy import (
+    POINTWISE,
+    BlockMerging,
+    DeployPointMLP,
+    ErfGELU,
+    deploy_swin,
+    softplus,
+)
 from pointocc.model.projector import STAT_BLOCK, BatchStatNorm, point_mlp
+from pointocc.model.swin import PatchMerging
 from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.pipeline import projector_feed
 from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_reference, pool_tree, pool_with_tree
@@ -126,12 +134,14 @@ def test_deployed_point_mlp_keeps_the_batch_statistics(n):
     assert torch.equal(ours[n:], ours[:1].expand(len(ours) - n, -1))
 
 
+@pytest.mark.parametrize("pointwise", POINTWISE)
 @pytest.mark.parametrize(
     "name,hw", [("nano-occ", (45, 30)), ("occ-t", (45, 30)), ("occ-t", (14, 21))]
 )
-def test_deployed_swin_equals_the_faithful_one(name, hw):
-    """The rewrites (GELU, split q/k/v, window gathers) against the faithful Swin, on a plane that
-    needs padding at every stage and on one whose stage 0 is whole windows."""
+def test_deployed_swin_equals_the_faithful_one(name, hw, pointwise):
+    """The rewrites (GELU, folded scale, window gathers, block merging, FFNs as 1x1
+    convolutions or MatMuls) against the faithful Swin, on a plane that needs padding at every
+    stage and on one whose stage 0 is whole windows."""
     config = get_config(name)
     torch.manual_seed(1)
     model = PointOcc(config).eval()
@@ -139,13 +149,37 @@ def test_deployed_swin_equals_the_faithful_one(name, hw):
         for module in model.modules():  # a visible relative position bias
             if hasattr(module, "relative_position_bias_table"):
                 module.relative_position_bias_table.normal_(0, 1)
-    swin = deploy_swin(model.lidar_backbone)
-    assert not any(isinstance(m, torch.nn.GELU) for m in swin.modules())
+    swin = deploy_swin(model.lidar_backbone, pointwise)
+    assert not any(isinstance(m, (torch.nn.GELU, torch.nn.Linear)) for m in swin.modules())
+    convs = sum(isinstance(m, torch.nn.Conv2d) for m in swin.modules())
+    assert convs == 1 + (2 * sum(config.depths) if pointwise == "conv" else 0)  # embed + FFNs
     assert any(isinstance(m, torch.nn.GELU) for m in model.lidar_backbone.modules())  # untouched
     x = torch.randn(1, config.point_channels, *hw)
     with torch.no_grad():
         for a, b in zip(swin(x), model.lidar_backbone(x)):
             assert rel(a, b) < REL
+
+
+def test_deploy_swin_rejects_an_unknown_pointwise_form():
+    model = PointOcc(get_config("nano-seg"))
+    with pytest.raises(ValueError, match="pointwise must be one of"):
+        deploy_swin(model.lidar_backbone, "gemm")
+
+
+@pytest.mark.parametrize("hw", [(6, 8), (7, 9), (1, 1)])
+def test_block_merging_equals_patch_merging(hw):
+    """Permuted LayerNorm and reduction give the Unfold-order merge's output, odd sizes padded."""
+    torch.manual_seed(3)
+    merging = PatchMerging(5)
+    with torch.no_grad():
+        for param in merging.parameters():
+            param.normal_()
+    x = torch.randn(1, hw[0] * hw[1], 5)
+    with torch.no_grad():
+        ours, ours_hw = BlockMerging(merging)(x, hw)
+        ref, ref_hw = merging(x, hw)
+    assert ours_hw == ref_hw
+    assert rel(ours, ref) < REL
 
 
 def test_erf_gelu_and_softplus_match_torch():

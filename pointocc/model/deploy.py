@@ -17,11 +17,18 @@ hold weights derived from a trained `PointOcc` and give its logits up to float r
   20, beyond which the two differ by under 2e-9.
 - In the Swin backbone (a copy; the trained modules are untouched), GELU is written
   x * (1 + erf(x / sqrt 2)) * 0.5, the form onnxruntime fuses into one vectorised Gelu kernel
-  (torch's own gelu exports as five elementwise operators that it does not fuse, 10x slower), and
-  the attention's qkv Linear is split into q, k and v Linears with the 1/sqrt(d) scale folded into
-  q's weights: no Split of the qkv tensor, no scaling pass. q, k and v enter their (shifted,
-  padded) windows by one precomputed gather each and the output returns by one more
-  (`WindowOrderMSA`), instead of pad, roll, partition, per-head transposes, reverse, roll and crop.
+  (torch's own gelu exports as five elementwise operators that it does not fuse, 10x slower).
+  The 1/sqrt(d) scale is folded into the q rows of the qkv Linear, and q, k and v enter their
+  (shifted, padded) windows by one precomputed gather each from its output, the attention
+  output returning by one more (`WindowOrderMSA`), instead of pad, roll, partition, split,
+  per-head transposes, reverse, roll and crop. Patch merging concatenates each 2x2
+  neighbourhood in (kh, kw, c) order, with the LayerNorm and reduction permuted to match
+  (`BlockMerging`), so its transpose moves rows instead of single floats.
+- The Swin FFNs run as 1x1 convolutions on the tokens' channels-last map (`ConvFFN`):
+  onnxruntime's blocked convolution kernels beat its Gemm on these shapes, and the GELU between
+  them stays in the blocked layout. The attention's Linears stay MatMuls (for them the
+  reorders in and out of the blocked layout cost more than the kernels save), and the int8
+  variant keeps the FFNs as MatMuls too, which its quantiser rewrites (`POINTWISE`).
 - The projector pools by a tree of duplicate-free gathers and maxima instead of a scatter-max
   (`pointocc_runtime.pooling`): the same maxima, bitwise, on every onnxruntime thread count.
 - Its point MLP (`DeployPointMLP`) takes the same two-level batch statistics without copying a
@@ -52,7 +59,7 @@ from pointocc_runtime.sampling import grid_tables
 from .head import TPVHead
 from .neck import FPN
 from .projector import STAT_BLOCK, BatchStatNorm, Projector
-from .swin import FFN, ShiftWindowMSA, Swin, shift_mask
+from .swin import FFN, PatchMerging, ShiftWindowMSA, Swin, shift_mask
 
 
 def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
@@ -124,13 +131,13 @@ def window_order(
 
 
 class WindowOrderMSA(nn.Module):
-    """`swin.ShiftWindowMSA` by gathers, with separate q, k, v Linears (the 1/sqrt(d) scale folded
-    into q) and the relative position bias gathered once into a (1, heads, N, N) constant.
+    """`swin.ShiftWindowMSA` by gathers, with the 1/sqrt(d) scale folded into the q rows of the
+    qkv Linear and the relative position bias gathered once into a (1, heads, N, N) constant.
 
-    q, k and v are computed on the tokens plus one zero token (every padded slot's input),
-    gathered straight into (windows, heads, slots, head_dim), and the attention output is
-    gathered back into token order before the output projection (a per-token Linear, so padded
-    slots are never projected).
+    q, k and v are computed on the tokens plus one zero token (every padded slot's input) by one
+    Linear, gathered straight from its (T + 1, 3C) output into (windows, heads, slots, head_dim)
+    each, and the attention output is gathered back into token order before the output
+    projection (a per-token Linear, so padded slots are never projected).
     """
 
     def __init__(self, shifted: ShiftWindowMSA):
@@ -138,13 +145,12 @@ class WindowOrderMSA(nn.Module):
         self.window, self.shift = shifted.window, shifted.shift
         msa = shifted.w_msa
         dims = msa.proj.in_features
-        w, b = msa.qkv.weight.detach(), msa.qkv.bias.detach()
-        self.q, self.k, self.v = (nn.Linear(dims, dims) for _ in range(3))
+        self.qkv = nn.Linear(dims, 3 * dims)
         with torch.no_grad():
-            for i, lin in enumerate((self.q, self.k, self.v)):
-                scale = msa.scale if i == 0 else 1.0
-                lin.weight.copy_(w[i * dims : (i + 1) * dims] * scale)
-                lin.bias.copy_(b[i * dims : (i + 1) * dims] * scale)
+            scale = torch.ones(3 * dims)
+            scale[:dims] = msa.scale
+            self.qkv.weight.copy_(msa.qkv.weight * scale[:, None])
+            self.qkv.bias.copy_(msa.qkv.bias * scale)
         self.proj = msa.proj
         self.heads = msa.heads
         n = msa.window**2
@@ -162,12 +168,11 @@ class WindowOrderMSA(nn.Module):
         d, n = c // heads, ws * ws
         into, back, nw = window_order(h, w, ws, self.shift, heads)
         into, back = into.to(x.device), back.to(x.device)
-        rows = torch.cat([x[0], x.new_zeros(1, c)])  # (H*W + 1, C), the zero token last
-
-        def windows(linear: nn.Module) -> Tensor:
-            return linear(rows).reshape(-1, d)[into].reshape(nw, heads, n, d)
-
-        q, k, v = windows(self.q), windows(self.k), windows(self.v)
+        # row (token, head) of a (T + 1, C) map -> row (token, part, head) of the (T + 1, 3C) one
+        into = (into // heads) * (3 * heads) + into % heads
+        rows = torch.cat([x, x.new_zeros(1, 1, c)], dim=1)  # (1, T + 1, C), the zero token last
+        qkv = self.qkv(rows).reshape(-1, d)  # ((T + 1) * 3 * heads, d)
+        q, k, v = (qkv[into + part * heads].reshape(nw, heads, n, d) for part in range(3))
         attn = q @ k.transpose(-2, -1) + self.bias  # (nW, heads, N, N)
         if self.shift:
             hp, wp = h + (-h) % ws, w + (-w) % ws
@@ -176,6 +181,65 @@ class WindowOrderMSA(nn.Module):
         out = attn.softmax(dim=-1) @ v  # (nW, heads, N, d)
         out = out.reshape(-1, d)[back].reshape(1, tokens, c)
         return self.proj(out)
+
+
+def conv1x1(linear: nn.Linear) -> nn.Conv2d:
+    """The same map as a 1x1 convolution over channels."""
+    conv = nn.Conv2d(linear.in_features, linear.out_features, 1, bias=linear.bias is not None)
+    with torch.no_grad():
+        conv.weight.copy_(linear.weight[:, :, None, None])
+        if linear.bias is not None:
+            conv.bias.copy_(linear.bias)
+    return conv
+
+
+class ConvFFN(nn.Module):
+    """`swin.FFN` as 1x1 convolution -> GELU -> 1x1 convolution on the tokens.
+
+    The rows (1, T, C) are viewed as a (1, 1, T, C) channels-last map and transposed to
+    (1, C, 1, T); onnxruntime turns that Transpose into the channels-last input reorder of its
+    blocked (NCHWc) convolutions and the Transpose back into their output reorder, and runs the
+    GELU between them on the blocked layout. Alone, this FFN ran 1.1-1.5x faster than the Gemm
+    form on each Swin-T stage's shape; the whole occ backbone 1.08-1.10x.
+    """
+
+    def __init__(self, ffn: FFN):
+        super().__init__()
+        self.layers = nn.Sequential(conv1x1(ffn.layers[0][0]), ErfGELU(), conv1x1(ffn.layers[1]))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x (1, T, C) -> (1, T, C)."""
+        b, t, c = x.shape
+        y = self.layers(x.reshape(b, 1, t, c).permute(0, 3, 1, 2))  # (1, C, 1, T)
+        return y.permute(0, 2, 3, 1).reshape(b, t, c)
+
+
+class BlockMerging(nn.Module):
+    """`swin.PatchMerging` with its 2x2 neighbourhoods concatenated in (kh, kw, c) order: the
+    transpose moves whole rows of 2C floats, not single floats as the Unfold order (c, kh, kw)
+    does; the LayerNorm's affine parameters and the reduction's input columns are permuted to
+    match, so the output is the same up to the order of the normalisation's sums."""
+
+    def __init__(self, merging: PatchMerging):
+        super().__init__()
+        c = merging.norm.normalized_shape[0] // 4
+        kh, kw, ch = np.meshgrid(np.arange(2), np.arange(2), np.arange(c), indexing="ij")
+        unfold = torch.from_numpy((ch * 4 + kh * 2 + kw).reshape(-1))  # ours -> Unfold channel
+        self.norm = copy.deepcopy(merging.norm)
+        self.reduction = nn.Linear(4 * c, 2 * c, bias=False)
+        with torch.no_grad():
+            self.norm.weight.copy_(merging.norm.weight[unfold])
+            self.norm.bias.copy_(merging.norm.bias[unfold])
+            self.reduction.weight.copy_(merging.reduction.weight[:, unfold])
+
+    def forward(self, x: Tensor, hw: tuple[int, int]) -> tuple[Tensor, tuple[int, int]]:
+        """x (1, H*W, C) -> (1, ceil(H/2) * ceil(W/2), 2C)."""
+        b, _, c = x.shape
+        h, w = hw
+        x = F.pad(x.reshape(b, h, w, c), (0, 0, 0, w % 2, 0, h % 2))  # (1, Hp, Wp, C)
+        h2, w2 = (h + 1) // 2, (w + 1) // 2
+        x = x.reshape(b, h2, 2, w2, 2 * c).transpose(2, 3)  # (1, H/2, W/2, kh, (kw, C))
+        return self.reduction(self.norm(x.reshape(b, h2 * w2, 4 * c))), (h2, w2)
 
 
 class MatMulLinear(nn.Module):
@@ -195,15 +259,26 @@ class MatMulLinear(nn.Module):
         return y if self.bias is None else y + self.bias
 
 
-def deploy_swin(backbone: Swin) -> Swin:
+#: How the deployed backbone runs its FFNs: "conv" (1x1 convolutions, `ConvFFN`, the fp32
+#: default) or "matmul" (MatMul nodes, the form `pointocc_export.quantize` quantises).
+POINTWISE = ("conv", "matmul")
+
+
+def deploy_swin(backbone: Swin, pointwise: str = "conv") -> Swin:
     """A copy of the backbone with the deployment rewrites (same weights, same outputs)."""
+    if pointwise not in POINTWISE:
+        raise ValueError(f"pointwise must be one of {POINTWISE}, got {pointwise!r}")
     out = copy.deepcopy(backbone).eval()
     for module in list(out.modules()):
-        if isinstance(module, FFN):
+        if isinstance(module, FFN) and pointwise == "matmul":
             module.layers[0][1] = ErfGELU()
         for name, child in module.named_children():
             if isinstance(child, ShiftWindowMSA):
                 setattr(module, name, WindowOrderMSA(child))
+            elif isinstance(child, FFN) and pointwise == "conv":
+                setattr(module, name, ConvFFN(child))
+            elif isinstance(child, PatchMerging):
+                setattr(module, name, BlockMerging(child))
     for module in list(out.modules()):
         for name, child in module.named_children():
             if isinstance(child, nn.Linear):
@@ -300,10 +375,17 @@ class DeployProjector(nn.Module):
 class DeployEncoder(nn.Module):
     """The backbone graph: Swin-T + FPN per plane, then the head's first Linear on the rows."""
 
-    def __init__(self, config: PointOccConfig, backbone: Swin, neck: FPN, head: TPVHead):
+    def __init__(
+        self,
+        config: PointOccConfig,
+        backbone: Swin,
+        neck: FPN,
+        head: TPVHead,
+        pointwise: str = "conv",
+    ):
         super().__init__()
         self.config = config
-        self.backbone = deploy_swin(backbone)
+        self.backbone = deploy_swin(backbone, pointwise)
         self.neck = neck
         lin1 = head.decoder[0]
         self.register_buffer("weight", lin1.weight.detach().clone())  # (hidden, F)
@@ -395,6 +477,9 @@ class GridHead(nn.Module):
 
 
 __all__ = [
+    "BlockMerging",
+    "ConvFFN",
+    "POINTWISE",
     "DeployEncoder",
     "DeployPointMLP",
     "DeployProjector",

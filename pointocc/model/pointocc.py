@@ -69,12 +69,14 @@ class PointOcc(nn.Module):
         self.lidar_neck = FPN(config)
         self.tpv_aggregator = TPVHead(config)
 
-    def graphs(self) -> dict[str, nn.Module]:
-        """The deployment graphs' modules (`deploy`), built from this model's current weights."""
+    def graphs(self, pointwise: str = "conv") -> dict[str, nn.Module]:
+        """The deployment graphs' modules (`deploy`), built from this model's current weights;
+        `pointwise` is how the backbone runs its per-token Linears (`deploy.POINTWISE`)."""
         head = self.tpv_aggregator
+        backbone = DeployEncoder(self.config, self.lidar_backbone, self.lidar_neck, head, pointwise)
         out = {
             "projector": DeployProjector(self.lidar_tokenizer),
-            "backbone": DeployEncoder(self.config, self.lidar_backbone, self.lidar_neck, head),
+            "backbone": backbone,
             "head": PointHead(head),
         }
         if self.config.task == "occ":
