@@ -94,6 +94,34 @@ def test_onnxruntime_fuses_the_backbone_gelu(exported):
     assert "Erf" not in ops and ops.count("Gelu") == 3 * blocks
 
 
+def test_onnxruntime_runs_the_ffn_in_its_blocked_convolution_layout(exported):
+    """`ConvFFN` pays only if onnxruntime keeps conv -> Gelu -> conv in its NCHWc layout and folds
+    the transposes around them into channels-last reorders: every Gelu sits between two blocked
+    convolutions, and no Transpose is left next to one."""
+    path, model = exported("nano-occ")
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(path.parent / "backbone.nchwc.onnx")
+    ort.InferenceSession(str(path / "backbone.onnx"), options, providers=["CPUExecutionProvider"])
+    nodes = onnx.load(options.optimized_model_filepath).graph.node
+    producer = {o: n for n in nodes for o in n.output}
+    consumers: dict[str, list] = {}
+    for n in nodes:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    gelus = [n for n in nodes if n.op_type == "Gelu"]
+    assert len(gelus) == 3 * sum(model.config.depths)
+    for gelu in gelus:
+        before, after = producer[gelu.input[0]], consumers[gelu.output[0]]
+        assert (before.op_type, before.domain) == ("Conv", "com.microsoft.nchwc")
+        assert [(n.op_type, n.domain) for n in after] == [("Conv", "com.microsoft.nchwc")]
+        into = producer[before.input[0]]
+        out = consumers[after[0].output[0]]
+        assert into.op_type == "ReorderInput" and [n.op_type for n in out] == ["ReorderOutput"]
+        for reorder in (into, out[0]):
+            channels_last = {a.name: a.i for a in reorder.attribute}.get("channels_last")
+            assert channels_last == 1, f"{reorder.name} kept its Transpose"
+
+
 def _one_node_model(op, inputs, outputs, opset, domain="", **attrs):
     node = helper.make_node(
         op, [i.name for i in inputs], [o.name for o in outputs], domain=domain, **attrs
