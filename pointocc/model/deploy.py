@@ -199,8 +199,8 @@ class ConvFFN(nn.Module):
     The rows (1, T, C) are viewed as a (1, 1, T, C) channels-last map and transposed to
     (1, C, 1, T); onnxruntime turns that Transpose into the channels-last input reorder of its
     blocked (NCHWc) convolutions and the Transpose back into their output reorder, and runs the
-    GELU between them on the blocked layout. Alone, this FFN ran 1.1-1.5x faster than the Gemm
-    form on each Swin-T stage's shape; the whole occ backbone 1.08-1.10x.
+    GELU between them on the blocked layout. Alone, it runs 1.1-1.3x faster than the Gemm form
+    on the Swin-T stage shapes (`benchmarks/pointwise_ffn.py`).
     """
 
     def __init__(self, ffn: FFN):
