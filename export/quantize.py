@@ -15,8 +15,8 @@ from pathlib import Path
 PRECISIONS = ("fp32", "int8")
 #: Graphs each precision changes.
 QUANTISED_GRAPHS = {"fp32": (), "int8": ("backbone",)}
-#: How each precision's backbone runs its per-token Linears (`pointocc.model.deploy.POINTWISE`):
-#: fp32 as 1x1 convolutions (faster in onnxruntime), int8 as the MatMuls the quantiser rewrites.
+#: How each precision's backbone runs its Swin FFNs (`pointocc.model.deploy.POINTWISE`): fp32 as
+#: 1x1 convolutions (faster in onnxruntime), int8 as the MatMuls the quantiser rewrites.
 BACKBONE_POINTWISE = {"fp32": "conv", "int8": "matmul"}
 
 

@@ -270,13 +270,13 @@ def deploy_swin(backbone: Swin, pointwise: str = "conv") -> Swin:
         raise ValueError(f"pointwise must be one of {POINTWISE}, got {pointwise!r}")
     out = copy.deepcopy(backbone).eval()
     for module in list(out.modules()):
-        if isinstance(module, FFN) and pointwise == "matmul":
-            module.layers[0][1] = ErfGELU()
         for name, child in module.named_children():
             if isinstance(child, ShiftWindowMSA):
                 setattr(module, name, WindowOrderMSA(child))
             elif isinstance(child, FFN) and pointwise == "conv":
                 setattr(module, name, ConvFFN(child))
+            elif isinstance(child, FFN):
+                child.layers[0][1] = ErfGELU()
             elif isinstance(child, PatchMerging):
                 setattr(module, name, BlockMerging(child))
     for module in list(out.modules()):

@@ -71,7 +71,7 @@ class PointOcc(nn.Module):
 
     def graphs(self, pointwise: str = "conv") -> dict[str, nn.Module]:
         """The deployment graphs' modules (`deploy`), built from this model's current weights;
-        `pointwise` is how the backbone runs its per-token Linears (`deploy.POINTWISE`)."""
+        `pointwise` is how the backbone runs its Swin FFNs (`deploy.POINTWISE`)."""
         head = self.tpv_aggregator
         backbone = DeployEncoder(self.config, self.lidar_backbone, self.lidar_neck, head, pointwise)
         out = {
