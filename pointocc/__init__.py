@@ -3,7 +3,7 @@
 Importing this package does not import torch; `pointocc.model` does.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from .config import PRESETS, PointOccConfig, get_config
 

@@ -5,11 +5,12 @@ from pointocc_runtime.config import (
     NUSCENES16_CLASSES,
     PLANE_AXES,
     PLANES,
+    POOLING,
     PRESETS,
     ConfigError,
     PointOccConfig,
+    PoolingMismatchError,
     get_config,
-    spconv_zero_floor,
 )
 
 __all__ = [
@@ -20,5 +21,6 @@ __all__ = [
     "ConfigError",
     "PointOccConfig",
     "get_config",
-    "spconv_zero_floor",
+    "POOLING",
+    "PoolingMismatchError",
 ]

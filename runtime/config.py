@@ -80,9 +80,11 @@ PLANES = ("hw", "wd", "dh")
 #: For each plane: (kept axis 0, kept axis 1, pooled axis), axes numbered (rho, phi, z) = (0, 1, 2).
 PLANE_AXES = {"hw": (0, 1, 2), "wd": (1, 2, 0), "dh": (2, 0, 1)}
 
-#: spconv's SparseMaxPool3d zero-initialises its output when the pooling window has more cells than
-#: this, so the original's pooled value there is max(0, max_i f_i) instead of max_i f_i.
-SPCONV_NATIVE_POOL_CELLS = 32
+#: The pooling semantics of every config: the original's spconv `SparseMaxPool3d` starts each
+#: pooled value from 0, on every plane and every window size, so an occupied (cell, group) slot
+#: holds max(0, max_i f_i) and an empty slot 0. Serialised with the config (checkpoints, ONNX
+#: metadata, manifests); configs written before it was the rule are refused (`from_dict`).
+POOLING = "spconv-max-floor0"
 
 
 class ConfigError(ValueError):
@@ -103,9 +105,8 @@ class PointOccConfig:
         group_remainder: "drop" (the original): when size % K != 0 the cells beyond K * (size // K)
             along the pooled axis fall into no group and are left out of that plane. The paper's
             segmentation DH plane drops phi cells 352..359 this way. "error" rejects such sizes.
-        pool_zero_floor: per plane (hw, wd, dh): True where the original's pooled value is
-            max(0, max_i f_i) (spconv's native path, pooling windows of more than 32 cells), False
-            where it is the true max. Empty slots are 0 either way.
+        pooling: the pooling semantics, `POOLING` (the original's: every pooled value is
+            max(0, max_i f_i), an empty slot 0); the only value this version computes.
         embed_dims, depths, num_heads, window_size, mlp_ratio, patch_size, drop_path_rate: Swin-T.
         neck_channels: FPN output width (the TPV feature width).
         head_hidden: width of the head's hidden layer.
@@ -125,7 +126,7 @@ class PointOccConfig:
     point_channels: int = 128
     groups: int = 8
     group_remainder: str = "drop"
-    pool_zero_floor: tuple[bool, bool, bool] = (False, True, True)
+    pooling: str = POOLING
     embed_dims: int = 96
     depths: tuple[int, ...] = (2, 2, 6, 2)
     num_heads: tuple[int, ...] = (3, 6, 12, 24)
@@ -223,8 +224,8 @@ class PointOccConfig:
                         f"grid_size[{axis}] = {n} is not divisible by groups = {self.groups}; "
                         "choose a divisor or set group_remainder='drop' (the original's rule)"
                     )
-        if len(self.pool_zero_floor) != 3:
-            fail("pool_zero_floor needs one bool per plane (hw, wd, dh)")
+        if self.pooling != POOLING:
+            fail(f"pooling must be {POOLING!r} (the original's), got {self.pooling!r}")
         if len(self.depths) != len(self.num_heads) or len(self.depths) != 4:
             fail("depths and num_heads need 4 entries (Swin stages 0..3; stages 1..3 are used)")
         for dims, heads in zip(self.stage_dims, self.num_heads):
@@ -251,6 +252,9 @@ class PointOccConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PointOccConfig:
+        if not isinstance(data, dict):
+            raise ConfigError(f"a config must be a JSON object, got {type(data).__name__}")
+        data = _upgrade_pooling(data)
         known = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - set(known))
         if unknown:
@@ -271,15 +275,35 @@ class PointOccConfig:
         return dataclasses.replace(self, **changes)
 
 
+class PoolingMismatchError(ConfigError):
+    """A config (of a checkpoint or model directory) whose pooling is not the original's."""
+
+
+def _upgrade_pooling(data: dict[str, Any]) -> dict[str, Any]:
+    """Configs before `pooling` carried `pool_zero_floor`, one flag per plane (hw, wd, dh), and
+    floored only some planes. All three True is today's function; anything else is refused."""
+    if "pool_zero_floor" not in data:
+        return data
+    data = dict(data)
+    floor = [bool(f) for f in data.pop("pool_zero_floor")]
+    if "pooling" in data or (len(floor) == 3 and all(floor)):
+        return data
+    unfloored = [p for p, f in zip(PLANES, floor) if not f]
+    raise PoolingMismatchError(
+        f"config {data.get('name', '?')!r} was written by a pointocc that pooled the "
+        f"{'/'.join(unfloored)} plane(s) without the original's floor at 0 "
+        f"(pool_zero_floor = {tuple(floor)}); the original (spconv SparseMaxPool3d) floors every "
+        "pooled value at 0 on every plane, so these weights or graphs compute another function. "
+        "Re-export model directories from a checkpoint of this version; retrain checkpoints "
+        "trained with the old pooling (the authors' own checkpoints load with "
+        "PointOcc.load_original and a preset config)."
+    )
+
+
 def _tuplify(value: Any) -> Any:
     if isinstance(value, list):
         return tuple(_tuplify(v) for v in value)
     return value
-
-
-def spconv_zero_floor(grid_size: tuple[int, int, int], groups: int) -> tuple[bool, bool, bool]:
-    """The original's per-plane zero floor: True where the pooling window exceeds 32 cells."""
-    return tuple(grid_size[PLANE_AXES[p][2]] // groups > SPCONV_NATIVE_POOL_CELLS for p in PLANES)
 
 
 def _occ(name: str, grid: tuple[int, int, int]) -> PointOccConfig:
@@ -289,13 +313,10 @@ def _occ(name: str, grid: tuple[int, int, int]) -> PointOccConfig:
         grid_size=grid,
         point_channels=128,
         groups=8,
-        pool_zero_floor=spconv_zero_floor(grid, 8),
     )
 
 
-def _nano(
-    name: str, task: str, grid: tuple[int, int, int], groups: int, zero_floor: tuple[bool, ...]
-) -> PointOccConfig:
+def _nano(name: str, task: str, grid: tuple[int, int, int], groups: int) -> PointOccConfig:
     """A tiny variant: 16-wide Swin with depths 2-2-2-2, C = 32, 32-wide neck, 128x128x16 grid."""
     return PointOccConfig(
         name=name,
@@ -303,7 +324,6 @@ def _nano(
         grid_size=grid,
         point_channels=32,
         groups=groups,
-        pool_zero_floor=zero_floor,
         embed_dims=16,
         depths=(2, 2, 2, 2),
         num_heads=(1, 2, 4, 8),
@@ -326,17 +346,14 @@ PRESETS: dict[str, PointOccConfig] = {
         task="seg",
         point_channels=256,
         groups=16,
-        pool_zero_floor=spconv_zero_floor((480, 360, 32), 16),
     ),
     # Tiny variants for CI and CPU training. They keep every code path of the paper configs:
-    # pooling with zero floor (occ) and a dropped remainder (seg: phi 44 / 8 -> 5, drops 4 cells),
+    # a dropped group remainder (seg: phi 44 / 8 -> 5, drops 4 cells),
     # window padding (no size is a multiple of 7) and shift masks (sizes above the window), FPN.
-    "nano-occ": _nano("nano-occ", "occ", (64, 48, 8), groups=4, zero_floor=(False, True, True)),
-    "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8, zero_floor=(False, False, False)),
+    "nano-occ": _nano("nano-occ", "occ", (64, 48, 8), groups=4),
+    "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8),
     # nano-seg with SemanticKITTI's class set (train with semantickitti:PATH).
-    "nano-seg-kitti": _nano(
-        "nano-seg-kitti", "seg", (64, 44, 16), groups=8, zero_floor=(False, False, False)
-    ).replace(
+    "nano-seg-kitti": _nano("nano-seg-kitti", "seg", (64, 44, 16), groups=8).replace(
         num_classes=20, class_names=SEMANTICKITTI_CLASSES, class_colours=SEMANTICKITTI_COLOURS
     ),
 }

@@ -15,13 +15,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .config import PointOccConfig
+from .config import ConfigError, PointOccConfig
 from .contract import GraphContract, TensorSpec, graph_names
 
 MANIFEST = "manifest.json"
 FORMAT = "pointocc-model"
-#: Bumped whenever a graph's contract or the manifest layout changes incompatibly.
-FORMAT_VERSION = 2
+#: Bumped whenever a graph's contract, the manifest layout or the function the graphs compute
+#: changes incompatibly. 3: every plane's pooling floored at 0, as the original's spconv pool.
+FORMAT_VERSION = 3
+#: Why each older version is refused, beyond its number.
+OLDER = {
+    2: "its projector pools the HW plane (and, for segmentation, every plane) without the "
+    "original's floor at 0, so it computes another function than the original and than this "
+    "version",
+}
 
 
 class ModelDirError(ValueError):
@@ -87,13 +94,22 @@ def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
     if manifest.get("format") != FORMAT:
         raise ModelDirError(f"{manifest_path} is not a {FORMAT} manifest")
     version = manifest.get("format_version")
+    if version in OLDER:
+        raise ModelDirError(
+            f"{path} has model format version {version}: {OLDER[version]}. Re-export it with "
+            "this version of pointocc (`pointocc export --checkpoint ...`); weights trained with "
+            "that version's pooling need retraining to match the original"
+        )
     if version != FORMAT_VERSION:
         raise ModelDirError(
             f"{path} has model format version {version}, this pointocc_runtime reads version "
             f"{FORMAT_VERSION} (exported by pointocc {manifest.get('toolkit_version', '?')}); "
             "re-export it with this version of pointocc or install the matching runtime"
         )
-    config = PointOccConfig.from_dict(manifest["config"])
+    try:
+        config = PointOccConfig.from_dict(manifest["config"])
+    except ConfigError as err:
+        raise ModelDirError(f"{manifest_path}: {err}") from None
     contracts = {}
     for name in graph_names(config):
         entry = manifest["graphs"][name]

@@ -124,8 +124,14 @@ def drop_non_finite(points: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def cylindrical(xyz: np.ndarray) -> np.ndarray:
-    """Cartesian [N, 3] -> (rho, phi, z) [N, 3] in float64."""
-    xyz = xyz.astype(np.float64)
+    """Cartesian [N, 3] -> (rho, phi, z) [N, 3] in the input's own float dtype.
+
+    Points are float32, so rho and phi are computed in float32, as the original computes them
+    (numpy on the float32 cloud) before binning; float64 here would move a point lying within
+    float32 rounding of a cell edge into the neighbouring cell (29 of the 271,156 points of a
+    real 10-sweep cloud, on phi edges). The occupancy queries are float64 grid centres, and so
+    in the original.
+    """
     rho = np.sqrt(xyz[:, 0] ** 2 + xyz[:, 1] ** 2)
     phi = np.arctan2(xyz[:, 1], xyz[:, 0])
     return np.stack([rho, phi, xyz[:, 2]], axis=1)
@@ -134,7 +140,9 @@ def cylindrical(xyz: np.ndarray) -> np.ndarray:
 def to_cell_units(polar: np.ndarray, config: PointOccConfig) -> np.ndarray:
     """Cylindrical [N, 3] -> continuous cell coordinates [N, 3] (float64), clipped into range.
 
-    Cell i spans [i, i + 1); values outside the range land in the border cells.
+    Cell i spans [i, i + 1); values outside the range land in the border cells. The clip and the
+    division run in float64 whatever the input's dtype (the original clips its float32 polar
+    values against float64 bounds), so a point's cell is floor() of this.
     """
     lo = np.asarray(config.range_min, np.float64)
     hi = np.asarray(config.range_max, np.float64)
@@ -152,8 +160,8 @@ def prepare_points(points: np.ndarray, config: PointOccConfig) -> PreparedPoints
     Returns:
         PreparedPoints with N rows, in the order of the input.
     """
-    pts = check_points(points)
-    polar = cylindrical(pts[:, :3])  # (N, 3) float64, raw (unclipped)
+    pts = check_points(points)  # (N, 5) float32
+    polar = cylindrical(pts[:, :3]).astype(np.float64)  # (N, 3) float32 values, raw (unclipped)
     units = to_cell_units(polar, config)  # (N, 3) float64
     cell = np.floor(units).astype(np.int64)  # (N, 3)
     lo = np.asarray(config.range_min, np.float64)
@@ -190,11 +198,14 @@ def occupancy_queries(config: PointOccConfig) -> np.ndarray:
         float32 [X * Y * Z, 3] (rho, phi, z) in cell units, C order over the coarse grid
         (x slowest, z fastest); e.g. 256 * 256 * 20 = 1,310,720 rows for OpenOccupancy.
     """
-    lo = np.asarray(config.occ_range[:3], np.float64)
-    hi = np.asarray(config.occ_range[3:], np.float64)
+    # The original holds the range in float32: its voxel size is the float32 extent over the
+    # grid size, and the centres are float64 from there (up to 1.5e-6 m from a float64 range).
+    lo32 = np.asarray(config.occ_range[:3], np.float32)
+    hi32 = np.asarray(config.occ_range[3:], np.float32)
     size = np.asarray(config.occ_coarse_size)
-    voxel = (hi - lo) / size
+    lo = lo32.astype(np.float64)
+    voxel = (hi32 - lo32).astype(np.float64) / size
     axes = [(np.arange(n) + 0.5) * v + m for n, v, m in zip(size, voxel, lo)]
     gx, gy, gz = np.meshgrid(*axes, indexing="ij")
-    xyz = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # (Q, 3)
+    xyz = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # (Q, 3) float64
     return to_cell_units(cylindrical(xyz), config).astype(np.float32)

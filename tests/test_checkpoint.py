@@ -1,10 +1,12 @@
 """Checkpoints: the original's key names (SPEC 11) load with strict=True; our files round-trip."""
 
+import json
+
 import pytest
 import torch
 
 from pointocc.model import CheckpointError, PointOcc, load_checkpoint, save_checkpoint
-from pointocc_runtime.config import get_config
+from pointocc_runtime.config import PoolingMismatchError, get_config
 
 
 def original_keys(config) -> dict[str, tuple[int, ...]]:
@@ -135,3 +137,20 @@ def test_original_checkpoint_without_config_needs_one(tmp_path):
     with pytest.raises(CheckpointError, match="pass the config"):
         load_checkpoint(str(path))
     assert load_checkpoint(str(path), config).config == config
+
+
+def test_checkpoint_with_the_old_partial_pooling_floor_is_refused(tmp_path):
+    """A checkpoint written when only some planes were floored at 0 holds weights trained for
+    another function: loading it fails and says to retrain, never runs with today's pooling."""
+    torch.manual_seed(0)
+    model = PointOcc(get_config("nano-occ"))
+    path = tmp_path / "old.pt"
+    save_checkpoint(model, str(path))
+    payload = torch.load(path, weights_only=True)
+    config = json.loads(payload["config"])
+    del config["pooling"]
+    config["pool_zero_floor"] = [False, True, True]
+    payload["config"] = json.dumps(config)
+    torch.save(payload, path)
+    with pytest.raises(PoolingMismatchError, match="hw plane.*retrain"):
+        load_checkpoint(str(path))

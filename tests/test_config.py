@@ -4,7 +4,14 @@ import json
 
 import pytest
 
-from pointocc_runtime.config import PRESETS, ConfigError, PointOccConfig, get_config
+from pointocc_runtime.config import (
+    POOLING,
+    PRESETS,
+    ConfigError,
+    PointOccConfig,
+    PoolingMismatchError,
+    get_config,
+)
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -23,9 +30,8 @@ def test_paper_presets_match_the_spec():
     # group sizes: occupancy z 4, rho 60, phi 45; segmentation z 2, rho 30, phi int(360/16) = 22
     assert [occ.group_size(a) for a in (2, 0, 1)] == [4, 60, 45]
     assert [seg.group_size(a) for a in (2, 0, 1)] == [2, 30, 22]
-    # spconv's zero floor for windows of more than 32 cells: occupancy WD (60) and DH (45) only
-    assert occ.pool_zero_floor == (False, True, True)
-    assert seg.pool_zero_floor == (False, False, False)
+    # spconv's SparseMaxPool3d floors every pooled value at 0, on every plane of every preset
+    assert all(config.pooling == POOLING == "spconv-max-floor0" for config in PRESETS.values())
     assert get_config("occ-s").grid_size == (240, 180, 16)
     assert get_config("occ-t").grid_size == (120, 90, 8)
     assert occ.occ_coarse_size == (256, 256, 20)
@@ -65,6 +71,40 @@ def test_unknown_preset_and_unknown_field_errors_name_the_fix():
     data["future_field"] = 1
     with pytest.raises(ConfigError, match="upgrade"):
         PointOccConfig.from_dict(data)
+
+
+def legacy(name: str, floor: list[bool]) -> dict:
+    """A config as versions before `pooling` wrote it: one floor flag per plane."""
+    data = get_config(name).to_dict()
+    del data["pooling"]
+    data["pool_zero_floor"] = floor
+    return data
+
+
+@pytest.mark.parametrize(
+    "floor, planes",
+    [([False, True, True], "hw"), ([False, False, False], "hw/wd/dh"), ([True, True, False], "dh")],
+)
+def test_configs_with_the_old_partial_floor_are_refused(floor, planes):
+    """Checkpoints and model directories carry their config: one written when only some planes
+    were floored computes another function, and loading it says so and what to do."""
+    with pytest.raises(PoolingMismatchError, match=rf"pooled the {planes} plane\(s\) without") as e:
+        PointOccConfig.from_dict(legacy("occ", floor))
+    assert "Re-export" in str(e.value) and "retrain" in str(e.value)
+    with pytest.raises(ConfigError):  # the family of every config error
+        PointOccConfig.from_json(json.dumps(legacy("nano-seg", floor)))
+
+
+def test_an_old_config_that_floored_every_plane_is_todays_function():
+    assert PointOccConfig.from_dict(legacy("nano-occ", [True, True, True])) == get_config(
+        "nano-occ"
+    )
+
+
+@pytest.mark.parametrize("value", ["max", "", None])
+def test_another_pooling_is_rejected(value):
+    with pytest.raises(ConfigError, match="pooling must be 'spconv-max-floor0'"):
+        get_config("occ").replace(pooling=value)
 
 
 def test_config_is_frozen():

@@ -1,9 +1,10 @@
 """Point preprocessing (`pointocc_runtime.preprocess`) against a per-point reference (SPEC 2, 7).
 
-The reference below is written point by point with Python's `math` module on Python floats taken
-from the float32 inputs, following SPEC 2 literally: rho = sqrt(x^2 + y^2), phi = atan2(y, x),
-i = floor((clip(v, min, max - 1e-3) - min) / cell), cell = (max - min) / size. Integer outputs
-(cells, slots) are compared exactly; float32 outputs within FEATURE_RTOL / FEATURE_ATOL.
+The reference below is written point by point: rho = sqrt(x^2 + y^2) and phi = atan2(y, x) with
+numpy's float32 scalar operations on the float32 inputs (the original's numpy arithmetic on its
+float32 cloud), then with Python's `math` module on Python floats: i = floor((clip(v, min,
+max - 1e-3) - min) / cell), cell = (max - min) / size. Integer outputs (cells, slots) are compared
+exactly; float32 outputs within FEATURE_RTOL / FEATURE_ATOL.
 """
 
 from __future__ import annotations
@@ -36,8 +37,11 @@ CONFIGS = ["nano-occ", "nano-seg", "occ", "seg"]
 
 def reference_point(row: np.ndarray, config) -> tuple[list[int], list[float], list[float]]:
     """One point [5] (x, y, z, intensity, e) -> (cell [3], features [10], query [3])."""
+    x32, y32 = row[0], row[1]  # np.float32 scalars
+    rho, phi = np.sqrt(x32 * x32 + y32 * y32), np.arctan2(y32, x32)
+    assert rho.dtype == phi.dtype == np.float32
     x, y, z, intensity, e = (float(v) for v in row)
-    polar = (math.sqrt(x * x + y * y), math.atan2(y, x), z)
+    polar = (float(rho), float(phi), z)
     cell, rel, query = [], [], []
     for v, lo, hi, n in zip(polar, config.range_min, config.range_max, config.grid_size):
         size = (hi - lo) / n

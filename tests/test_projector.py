@@ -2,9 +2,9 @@
 
 The reference takes the point features f = model.point_mlp(features) (the point MLP itself is not
 under test), fills a dense [U, V, K, C] buffer with an explicit loop over points using the points'
-(rho, phi, z) cells (not the scatter slots), applies the zero floor where configured, sets empty
-slots to 0, concatenates the groups group-major and runs the model's plane MLP on every cell of
-the dense grid. `Projector.forward` must give the same planes.
+(rho, phi, z) cells (not the scatter slots), floors every pooled value at 0 as spconv's max-pool
+does (an empty slot is 0 too), concatenates the groups group-major and runs the model's plane MLP
+on every cell of the dense grid. `Projector.forward` must give the same planes.
 """
 
 from __future__ import annotations
@@ -30,20 +30,10 @@ ATOL_PERMUTED_F32 = 1e-5
 PLANE_AXES = {"hw": (0, 1, 2), "wd": (1, 2, 0), "dh": (2, 0, 1)}
 
 #: Small custom partition: z 6 / 4 groups -> z cells 4, 5 dropped from hw; phi 10 / 4 -> phi
-#: cells 8, 9 dropped from dh; rho 12 / 4 divides. Floors on hw and dh, so a floored plane drops.
-CUSTOM = {
-    "grid_size": (12, 10, 6),
-    "groups": 4,
-    "point_channels": 8,
-    "pool_zero_floor": (True, False, True),
-}
-#: One group (no grouping at all) with a floor on wd only.
-CUSTOM_K1 = {
-    "grid_size": (20, 16, 10),
-    "groups": 1,
-    "point_channels": 6,
-    "pool_zero_floor": (False, True, False),
-}
+#: cells 8, 9 dropped from dh; rho 12 / 4 divides.
+CUSTOM = {"grid_size": (12, 10, 6), "groups": 4, "point_channels": 8}
+#: One group (no grouping at all).
+CUSTOM_K1 = {"grid_size": (20, 16, 10), "groups": 1, "point_channels": 6}
 
 
 def make_config(name: str):
@@ -99,8 +89,11 @@ def projector_inputs(prepared) -> list[torch.Tensor]:
     return out
 
 
-def reference_planes(model: Projector, prepared, dtype: torch.dtype) -> list[np.ndarray]:
-    """Brute-force planes [1, C, U, V] per plane (hw, wd, dh), as float64 numpy."""
+def reference_planes(
+    model: Projector, prepared, dtype: torch.dtype, floor: bool = True
+) -> list[np.ndarray]:
+    """Brute-force planes [1, C, U, V] per plane (hw, wd, dh), as float64 numpy; `floor=False`
+    pools the true maxima instead of spconv's max(0, .)."""
     config = model.config
     k, c = config.groups, config.point_channels
     features = torch.from_numpy(prepared.features).to(dtype)
@@ -117,7 +110,7 @@ def reference_planes(model: Projector, prepared, dtype: torch.dtype) -> list[np.
                 continue  # the dropped remainder: in no group
             buf[cell[a], cell[b], g] = np.maximum(buf[cell[a], cell[b], g], f[n])
         empty = np.isneginf(buf)
-        if config.pool_zero_floor[("hw", "wd", "dh").index(plane)]:
+        if floor:
             buf = np.maximum(buf, 0.0)
         buf[empty] = 0.0
         dense = torch.from_numpy(buf.reshape(u_size * v_size, k * c)).to(dtype)  # g * C + c
@@ -168,8 +161,8 @@ def pooled_stats(model: Projector, prepared, plane: str) -> dict[str, int]:
 @pytest.mark.parametrize("name", ["nano-occ", "nano-seg", "custom", "custom-k1"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
 def test_projector_matches_brute_force(name, dtype):
-    """Each plane equals the dense reference on every cell: max per (cell, group), zero floor
-    where configured, empty slots 0, group-major concat, plane MLP on all U * V cells; atol
+    """Each plane equals the dense reference on every cell: max(0, max) per (cell, group),
+    empty slots 0, group-major concat, plane MLP on all U * V cells; atol
     ATOL_F64 in float64 and ATOL_F32 in float32. Shapes are hw (1, C, rho, phi),
     wd (1, C, phi, z), dh (1, C, z, rho)."""
     config, model, prepared = build(name)
@@ -192,7 +185,7 @@ def test_projector_matches_brute_force(name, dtype):
 @pytest.mark.parametrize("name", ["nano-occ", "nano-seg", "custom", "custom-k1"])
 def test_test_points_exercise_every_path(name):
     """The points above really cover the cases: empty slots, slots with several points, negative
-    maxima on every plane (so the zero floor matters), and dropped points exactly on the planes
+    maxima on every plane (so the floor at 0 matters), and dropped points exactly on the planes
     whose pooled size is not a multiple of K."""
     config, model, prepared = build(name)
     k = config.groups
@@ -211,33 +204,24 @@ def test_test_points_exercise_every_path(name):
     assert (prepared.cell[phi == np.float32(-math.pi), 1] == 0).all()
 
 
-def test_zero_floor_changes_the_output_only_where_configured():
-    """Turning the floor off on nano-occ's wd and dh planes changes them (negative maxima exist)
-    and leaves hw unchanged; with the floor on, the pooled input of wd and dh is >= 0."""
+def test_the_floor_changes_every_plane():
+    """Without spconv's floor every plane differs (negative maxima exist on each), and the
+    reference without floor is far from the model: the floor is not a no-op anywhere."""
     config, model, prepared = build("nano-occ")
-    inputs = projector_inputs(prepared)
-    no_floor = Projector(config.replace(pool_zero_floor=(False, False, False)))
-    no_floor.load_state_dict(model.state_dict())
     with torch.no_grad():
-        floored, plain = model(*inputs), no_floor(*inputs)
-    torch.testing.assert_close(floored[0], plain[0], rtol=0, atol=0)
-    for i in (1, 2):
-        assert (floored[i] - plain[i]).abs().max() > 1e-3
-    refs = reference_planes(no_floor, prepared, torch.float32)
-    for got, ref in zip(plain, refs):
-        np.testing.assert_allclose(got.double().numpy(), ref, rtol=0, atol=ATOL_F32)
+        planes = model(*projector_inputs(prepared))
+    unfloored = reference_planes(model, prepared, torch.float32, floor=False)
+    for plane, got, ref in zip(PLANE_AXES, planes, unfloored):
+        assert np.abs(got.double().numpy() - ref).max() > 1e-3, plane
 
 
 def test_group_max_literal():
-    """A literal scatter-max: two points share slot 0, one sits in slot 3, one in the sink (4);
-    slots 1 and 2 are empty (0). Without floor the true (negative) max stays; with floor
-    max(0, .)."""
+    """A literal scatter-max with spconv's floor: two points share slot 0, one sits in slot 3,
+    one in the sink (4); slots 1 and 2 are empty (0). Negative maxima become 0."""
     f = torch.tensor([[-1.0, 2.0], [-3.0, 5.0], [4.0, -2.0], [9.0, 9.0]])
     slot = torch.tensor([0, 0, 3, 4])
-    plain = group_max(f, slot, num_cells=2, groups=2, zero_floor=False)
-    floored = group_max(f, slot, num_cells=2, groups=2, zero_floor=True)
-    torch.testing.assert_close(plain, torch.tensor([[-1.0, 5.0, 0.0, 0.0], [0.0, 0.0, 4.0, -2.0]]))
-    torch.testing.assert_close(floored, torch.tensor([[0.0, 5.0, 0.0, 0.0], [0.0, 0.0, 4.0, 0.0]]))
+    pooled = group_max(f, slot, num_cells=2, groups=2)
+    torch.testing.assert_close(pooled, torch.tensor([[0.0, 5.0, 0.0, 0.0], [0.0, 0.0, 4.0, 0.0]]))
 
 
 # -------------------------------------------------------------------------------------------
@@ -283,7 +267,7 @@ def reference_planes_torch(model: Projector, prepared) -> list[torch.Tensor]:
     k, c = config.groups, config.point_channels
     f = model.point_mlp(torch.from_numpy(prepared.features).to(torch.float64))  # (N, C)
     out = []
-    for i, (plane, (a, b, pooled)) in enumerate(PLANE_AXES.items()):
+    for plane, (a, b, pooled) in PLANE_AXES.items():
         u_size, v_size = config.grid_size[a], config.grid_size[b]
         group_size = config.grid_size[pooled] // k
         members: dict[int, list[int]] = {}
@@ -292,9 +276,7 @@ def reference_planes_torch(model: Projector, prepared) -> list[torch.Tensor]:
             if g < k:
                 slot = (int(cell[a]) * v_size + int(cell[b])) * k + g
                 members.setdefault(slot, []).append(n)
-        rows = [f[idx].amax(dim=0) for idx in members.values()]
-        if config.pool_zero_floor[i]:
-            rows = [r.clamp(min=0) for r in rows]
+        rows = [f[idx].amax(dim=0).clamp(min=0) for idx in members.values()]
         index = torch.tensor(list(members), dtype=torch.int64)
         dense = f.new_zeros(u_size * v_size * k, c).index_put((index,), torch.stack(rows))
         y = model.plane_mlp(plane)(dense.reshape(u_size * v_size, k * c))  # (U * V, C)

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from pointocc_export.parity import MAX_REL, MIN_LABEL_AGREEMENT, compare, parity
 from pointocc_runtime.io import read_points, save_labels
-from pointocc_runtime.model_dir import ModelDirError, read_model_dir
+from pointocc_runtime.model_dir import FORMAT_VERSION, ModelDirError, read_model_dir
 from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.preprocess import PointsError, occupancy_queries
 from pointocc_runtime.synthetic import toy_sweep
@@ -114,6 +114,19 @@ def test_an_incompatible_model_directory_is_refused(exported, tmp_path):
     manifest["format_version"] = 99
     (bad / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ModelDirError, match="format version 99.*re-export"):
+        read_model_dir(bad)
+    # the previous version pooled without the original's floor on some planes: named as such
+    manifest["format_version"] = 2
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelDirError, match="version 2: .*without the original's floor.*Re-export"):
+        read_model_dir(bad)
+    # a config inside the manifest written with the old per-plane floor
+    manifest["format_version"] = FORMAT_VERSION
+    config = manifest["config"]
+    del config["pooling"]
+    config["pool_zero_floor"] = [False, False, False]
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelDirError, match="manifest.json: config 'nano-seg' .* Re-export"):
         read_model_dir(bad)
     (bad / "manifest.json").unlink()
     with pytest.raises(ModelDirError, match="no manifest.json"):

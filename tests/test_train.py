@@ -82,7 +82,12 @@ def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path):
 
 def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path):
     """torchrun, gloo: 2 ranks x 1 frame average their gradients exactly like 1 process x 2
-    frames; float32 all-reduce rounding leaves differences far below 1e-5."""
+    frames; float32 all-reduce rounding leaves differences far below 1e-5.
+
+    Both sides run torch on one thread. The pooling's floor at 0 makes the gradient jump where a
+    pooled feature crosses 0, so forwards that differ in the last bit (another thread count sums
+    in another order) could route a whole point's gradient elsewhere; on one thread each frame's
+    forward is the same computation in both runs."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     worker = str(TESTS / "ddp_worker.py")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
@@ -96,7 +101,12 @@ def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path):
         ddp_worker.CONFIG, open_source("synthetic:4", ddp_worker.CONFIG), tmp_path / "one",
         settings, log=lambda s: None,
     )  # fmt: skip
-    single.fit()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        single.fit()
+    finally:
+        torch.set_num_threads(threads)
     a, b = _state(tmp_path / "ddp" / "last.pt"), _state(tmp_path / "one" / "last.pt")
     for key in a:
         if key in CANCELLED_BY_BATCHNORM:

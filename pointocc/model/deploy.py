@@ -354,8 +354,9 @@ class DeployProjector(nn.Module):
     def forward(self, features: Tensor, *planes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Features (N, 10) + per plane: POOL_DEPTH tree levels (T_l, ARITY), rows (M, K),
         cells (M,) -> hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho)."""
-        cfg = self.config
-        f = self.point_mlp(features)  # (N, C)
+        # spconv's floor, max(0, max_i f_i) = max_i max(0, f_i), once on the points for all three
+        # planes: onnxruntime fuses it into the point MLP's last MatMul.
+        f = torch.relu(self.point_mlp(features))  # (N, C)
         per_plane = len(planes) // len(PLANES)
         out = []
         for i, p in enumerate(PLANES):
@@ -365,9 +366,7 @@ class DeployProjector(nn.Module):
                 x = x[level].amax(1)  # (T_l, C)
                 pooled.append(x)
             table = torch.cat(pooled + [f.new_zeros(1, f.shape[1])])  # (sum T_l + 1, C)
-            grouped = table[rows].flatten(1)  # (M, K * C), group-major
-            if cfg.pool_zero_floor[PLANES.index(p)]:
-                grouped = torch.relu(grouped)
+            grouped = table[rows].flatten(1)  # (M, K * C), group-major, >= 0
             out.append(self.projector.dense_plane(p, grouped, cells))
         return tuple(out)
 

@@ -6,8 +6,13 @@ DH plane MLPs), so the original checkpoints load unchanged.
 Pooling is a scatter-max from points straight into (occupied plane cell, group) slots whose indices
 come from `pointocc_runtime.preprocess` (see its docstring for the layout); no 3-D voxel grid and
 no dense (cell x group x C) buffer exist. Because max is associative this equals the original's
-voxel max followed by its sparse max-pool. The plane MLP runs on occupied cells only; every empty
-cell's input is all zeros, so its output is the one vector mlp(0), broadcast.
+voxel max followed by its sparse max-pool, including that pool's floor: spconv's
+`SparseMaxPool3d` starts every output from 0, so a slot holds max(0, max_i f_i) on every plane
+(`config.POOLING`). The plane MLP runs on occupied cells only; every empty cell's input is all
+zeros, so its output is the one vector mlp(0), broadcast.
+
+This is the faithful module (trained, and the reference of parity checks); the projector graph
+that ships is its exact rewrite `deploy.DeployProjector`, which shares these weights.
 """
 
 from __future__ import annotations
@@ -77,10 +82,9 @@ def point_mlp(in_channels: int, out_channels: int) -> nn.Sequential:
     )  # fmt: skip
 
 
-def group_max(
-    features: Tensor, point_slot: Tensor, num_cells: int, groups: int, zero_floor: bool
-) -> Tensor:
-    """Scatter-max point features into (occupied cell, group) slots.
+def group_max(features: Tensor, point_slot: Tensor, num_cells: int, groups: int) -> Tensor:
+    """Scatter-max point features into (occupied cell, group) slots, floored at 0 as spconv's
+    max-pool is: a slot holds max(0, max_i f_i), a slot without points 0.
 
     Args:
         features: (N, C) point features.
@@ -88,21 +92,20 @@ def group_max(
             sink for points that fall into no group.
         num_cells: M, the number of occupied plane cells.
         groups: K.
-        zero_floor: if True a slot holds max(0, max_i f_i) (the original's spconv path for large
-            windows), else the true max. A slot without points holds 0 either way.
 
     Returns:
         (M, K * C), group-major channels (index g * C + c).
     """
     n, c = features.shape
-    buffer = features.new_zeros(num_cells * groups + 1, c)  # (M*K + 1, C), last row = sink
+    floor = features.new_zeros(num_cells * groups + 1, c)  # (M*K + 1, C), last row = sink
     index = point_slot.unsqueeze(1).expand(n, c)  # (N, C)
-    pooled = buffer.scatter_reduce(0, index, features, reduce="amax", include_self=zero_floor)
+    pooled = floor.scatter_reduce(0, index, features, reduce="amax", include_self=True)
     return pooled[: num_cells * groups].reshape(num_cells, groups * c)  # (M, K*C)
 
 
 class Projector(nn.Module):
-    """Point MLP + spatial group pooling + per-plane MLPs (the future projector.onnx)."""
+    """Point MLP + spatial group pooling + per-plane MLPs (faithful; deployed as
+    `deploy.DeployProjector`)."""
 
     def __init__(self, config: PointOccConfig):
         super().__init__()
@@ -141,9 +144,7 @@ class Projector(nn.Module):
         return tuple(self._plane(f, plane, *slots[plane]) for plane in PLANES)
 
     def _plane(self, f: Tensor, plane: str, point_slot: Tensor, cells: Tensor) -> Tensor:
-        cfg = self.config
-        zero_floor = cfg.pool_zero_floor[PLANES.index(plane)]
-        grouped = group_max(f, point_slot, cells.shape[0], cfg.groups, zero_floor)  # (M, K*C)
+        grouped = group_max(f, point_slot, cells.shape[0], self.config.groups)  # (M, K*C)
         return self.dense_plane(plane, grouped, cells)
 
     def dense_plane(self, plane: str, grouped: Tensor, cells: Tensor) -> Tensor:
