@@ -142,15 +142,20 @@ def parity(
     points: np.ndarray,
     repeats: int = 5,
     log: Callable[[str], None] = lambda s: None,
+    provider: str | dict[str, str] | None = None,
+    precision: str | None = None,
 ) -> dict[str, Any]:
-    """The `pointocc parity --json` document.
+    """The `pointocc parity --json` document, for the graphs placed by `provider` / `precision`
+    (`pointocc_runtime.providers`; default: all on cpu, fp32). Graphs at a reduced precision,
+    of the model directory or of their provider, are held to the label agreement only.
 
     Returns:
         {"graphs": {graph: {"max_abs", "max_rel", "cosine"}}, "outputs": {graph.output: ...},
          "label_agreement", "deterministic", "threads_equal", "points", "passed"}.
     """
     model.eval()
-    two = Pipeline.from_dir(model_dir, threads=2)
+    two = Pipeline.from_dir(model_dir, threads=2, provider=provider, precision=precision)
+    runtime = two.describe()
     two_model = two.model
     chunk = two.model.query_chunk
     log(f"PyTorch reference on {len(points):,} points ...")
@@ -167,30 +172,37 @@ def parity(
         del again
     del two
     log("1 intra-op thread ...")
-    one_labels, one_logits = run_pipeline(Pipeline.from_dir(model_dir, threads=1), points)
+    one = Pipeline.from_dir(model_dir, threads=1, provider=provider, precision=precision)
+    one_labels, one_logits = run_pipeline(one, points)
     threads_equal = bool(
         np.array_equal(one_labels, labels)
         and compare(one_logits, logits)["max_rel"] <= THREADS_MAX_REL
     )
     agreement = float((labels == ref["labels"]).mean())
     doc["end_to_end"] = compare(logits, ref["logits"])
-    precision = two_model.precision
-    if precision == "fp32":
+    model_precision = two_model.precision
+    reduced = set(QUANTISED_GRAPHS.get(model_precision, ()))
+    reduced |= {g for g, p in runtime["graphs"].items() if p["precision"] != "fp32"}
+    if not reduced:
         passed = (
             all(g["max_rel"] <= MAX_REL for g in doc["graphs"].values())
             and doc["end_to_end"]["max_rel"] <= MAX_REL
             and agreement >= MIN_LABEL_AGREEMENT
         )
     else:
-        exact = [g for g in doc["graphs"] if g not in QUANTISED_GRAPHS[precision]]
+        exact = [g for g in doc["graphs"] if g not in reduced]
         passed = (
             all(doc["graphs"][g]["max_rel"] <= MAX_REL for g in exact)
             and agreement >= REDUCED_MIN_LABEL_AGREEMENT
         )
+    # "fp32", or the reduced precisions in play: the model directory's and its providers'
+    used = {p["precision"] for p in runtime["graphs"].values()} | {model_precision}
+    precision = "+".join(sorted(used - {"fp32"})) or "fp32"
     passed = passed and doc["rewrite"]["max_rel"] <= MAX_REL and deterministic and threads_equal
     return {
         **doc,
         "precision": precision,
+        "runtime": runtime,
         "label_agreement": agreement,
         "deterministic": bool(deterministic),
         "threads_equal": threads_equal,

@@ -57,6 +57,16 @@ def _load_points(args: argparse.Namespace):
     return read_points(args.points, args.format)
 
 
+def _pipeline(args: argparse.Namespace):
+    """The model directory's pipeline on the providers and precision the options ask for."""
+    from pointocc_runtime.pipeline import Pipeline
+
+    return Pipeline.from_dir(
+        args.model, threads=getattr(args, "threads", None), provider=args.provider,
+        precision=args.runtime_precision,
+    )  # fmt: skip
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from pointocc_export.exporter import export_model
     from pointocc_export.weights import build_model
@@ -85,7 +95,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 def _cmd_infer(args: argparse.Namespace) -> int:
     from pointocc_runtime.io import save_labels
-    from pointocc_runtime.pipeline import Pipeline
 
     out = Path(args.out)
     if not out.parent.is_dir():
@@ -94,7 +103,7 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out.name}: use a .bin, .npy or .npz file name")
     if args.logits and out.suffix.lower() != ".npz":
         raise ValueError(f"--logits needs an .npz output, got {out.name}")
-    pipeline = Pipeline.from_dir(args.model, threads=args.threads)
+    pipeline = _pipeline(args)
     task = args.task or pipeline.config.task
     if task != pipeline.config.task:
         raise ValueError(
@@ -124,7 +133,10 @@ def _cmd_parity(args: argparse.Namespace) -> int:
     model = model_for_dir(args.model, args.checkpoint)
     points = _load_points(args)
     log = (lambda s: print(s, file=sys.stderr)) if args.json else print
-    doc = parity(model, args.model, points, repeats=args.repeats, log=log)
+    doc = parity(
+        model, args.model, points, repeats=args.repeats, log=log,
+        provider=args.provider, precision=args.precision,
+    )  # fmt: skip
     print(json.dumps(doc, indent=2) if args.json else format_parity(doc))
     return 0 if doc["passed"] else 1
 
@@ -132,10 +144,9 @@ def _cmd_parity(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pointocc_runtime.bench import bench, format_bench, resample_points, with_throughput
     from pointocc_runtime.flops import stage_macs
-    from pointocc_runtime.pipeline import Pipeline
     from pointocc_runtime.preprocess import prepare_points
 
-    pipeline = Pipeline.from_dir(args.model, threads=args.threads)
+    pipeline = _pipeline(args)
     points = _load_points(args)
     model = None
     if args.torch:
@@ -161,7 +172,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from pointocc_export.flops import matmul_peak
 
         log(f"matrix-multiply peak ({args.threads or 'default'} threads) ...")
-        peak = matmul_peak(threads=args.threads)
+        peak = matmul_peak(threads=args.threads, placements=pipeline.placement.values())
         for doc in docs:
             with_throughput(doc, peak=peak)
     if args.scaling:
@@ -185,9 +196,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .model import load_checkpoint
 
     if args.model:
-        from pointocc_runtime.pipeline import Pipeline
-
-        model = Pipeline.from_dir(args.model)
+        model = _pipeline(args)
+    elif args.provider != "cpu" or args.runtime_precision != "fp32":
+        raise ValueError("--provider and --precision choose how an exported --model runs; a "
+                         "--checkpoint is evaluated in PyTorch")  # fmt: skip
     else:
         model = load_checkpoint(args.checkpoint).eval()
     source = open_source(args.data, model.config, "val")
@@ -196,6 +208,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.save:
         save_json(result, args.save)
     doc = eval_document(result, model.config.task)
+    if args.model:
+        doc["runtime"] = model.describe()
     print(json.dumps(doc, indent=2) if args.json else format_table(result))
     return 0
 
@@ -208,6 +222,20 @@ def _add_points(p: argparse.ArgumentParser) -> None:
         choices=["nuscenes", "kitti", "npy"],
         help="point file format (default: by extension: .pcd.bin, .bin, .npy)",
     )
+
+
+def _add_provider(p: argparse.ArgumentParser, dest: str = "runtime_precision") -> None:
+    p.add_argument(
+        "--provider", default="cpu", metavar="SPEC",
+        help="where the graphs run: cpu (default), openvino, cuda, tensorrt (that provider on "
+        "the graphs it measured faster on, cpu elsewhere), or graph=provider pairs such as "
+        "backbone=openvino,head=cpu (* = every graph); never falls back silently",
+    )  # fmt: skip
+    p.add_argument(
+        "--precision", dest=dest, default="fp32", choices=["fp32", "bf16", "fp16"],
+        help="fp32: exact (default); bf16 on openvino, fp16 on tensorrt (faster, approximate; "
+        "graphs on other providers stay fp32)",
+    )  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -271,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help=".bin (lidarseg submission), .npy or .npz")
     p.add_argument("--logits", action="store_true", help="also store logits (.npz only)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    _add_provider(p)
     p.set_defaults(func=_cmd_infer)
 
     p = sub.add_parser("parity", help="PyTorch vs the ONNX pipeline, per graph and end to end")
@@ -278,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_points(p)
     p.add_argument("--checkpoint", default=None, help="weights the directory was exported from")
     p.add_argument("--repeats", type=int, default=5, help="onnxruntime runs for determinism")
+    _add_provider(p, dest="precision")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_parity)
 
@@ -296,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--scaling", default=None, metavar="N,N,...",
         help="repeat at these point counts (the cloud subsampled or jittered-duplicated)",
     )  # fmt: skip
+    _add_provider(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 
@@ -333,6 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--model", help="an exported model directory (its ONNX pipeline)")
     p.add_argument("--data", required=True, help=f"evaluation source: {sources}")
     p.add_argument("--save", default=None, help="write the full result as JSON here")
+    _add_provider(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_eval)
     return parser

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .pipeline import Pipeline
+from .providers import Placement
 
 
 def percentiles(values: list[float]) -> dict[str, float]:
@@ -68,6 +69,7 @@ def bench(
         },
         "total_ms": percentiles([f["total"] for f in frames]),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "runtime": pipeline.describe(),
     }
     if torch_frame:
         doc["torch_total_ms"] = percentiles(torch_ms)
@@ -101,9 +103,16 @@ def with_throughput(doc: dict, macs: dict | None = None, peak: dict | None = Non
     if peak is not None:
         doc["matmul_peak_gflop_per_s"] = peak
         doc["fraction_of_peak"] = {
-            s: v / peak["onnxruntime_fp32"] for s, v in doc.get("gflop_per_s", {}).items()
+            s: v / peak[stage_peak(doc, s)] for s, v in doc.get("gflop_per_s", {}).items()
         }
     return doc
+
+
+def stage_peak(doc: dict, stage: str) -> str:
+    """The matmul-peak key a stage is compared with: that of its graph's provider and precision
+    (the head stage: the head graph's), e.g. "onnxruntime_fp32" or "openvino_bf16"."""
+    placed = doc.get("runtime", {}).get("graphs", {}).get(stage)
+    return Placement(**placed).key if placed else Placement().key
 
 
 def format_bench(doc: dict) -> str:

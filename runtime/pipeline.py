@@ -16,12 +16,22 @@ import numpy as np
 from .config import PLANES, PointOccConfig
 from .model_dir import ModelDir, read_model_dir
 from .preprocess import PreparedPoints, prepare_points
+from .providers import resolve_placement, versions
 from .sampling import GridTables, grid_tables, point_tables
 from .session import GraphSession
 from .upsample import occupancy_argmax
 
 #: onnxruntime memory arena per graph (see `GraphSession`).
 ARENA = {"projector": "shrink", "backbone": "shrink", "head": "keep", "grid_head": "keep"}
+
+
+def check_threads(threads) -> int | None:
+    """None (one per core) or a positive int; anything else is refused with what was found."""
+    if threads is None:
+        return None
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be a positive int or None, got {threads!r}")
+    return threads
 
 
 def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
@@ -56,14 +66,28 @@ class Pipeline:
     """The graphs of a model directory, run on raw LiDAR points."""
 
     def __init__(
-        self, model: ModelDir, threads: int | None = None, providers: list[str] | None = None
+        self,
+        model: ModelDir,
+        threads: int | None = None,
+        provider: str | dict[str, str] | None = None,
+        precision: str | None = None,
     ):
+        """Args:
+        model: a read model directory.
+        threads: intra-op threads per graph (None: one per core).
+        provider: where the graphs run, a placement spec (`providers`): "cpu" (default),
+            "openvino" (its measured graphs on OpenVINO, the rest on cpu), "backbone=openvino",
+            "*=openvino", or {graph: provider}.
+        precision: "fp32" (default, exact), or "bf16" / "fp16" on the graphs whose provider runs
+            it. The model directory's own precision (`pointocc export --precision`) is separate.
+        """
         self.model = model
-        self.threads = threads
+        self.threads = check_threads(threads)
         self.config: PointOccConfig = model.config
+        self.placement = resolve_placement(provider, precision, tuple(model.contracts))
         self.sessions = {
             name: GraphSession(
-                model.graph_path(name), contract, threads, providers, arena=ARENA[name]
+                model.graph_path(name), contract, threads, self.placement[name], ARENA[name]
             )
             for name, contract in model.contracts.items()
         }
@@ -75,11 +99,26 @@ class Pipeline:
         cls,
         path: str | Path,
         threads: int | None = None,
-        providers: list[str] | None = None,
+        provider: str | dict[str, str] | None = None,
+        precision: str | None = None,
         verify: bool = True,
     ) -> Pipeline:
         """Open a model directory (hashes checked unless verify=False)."""
-        return cls(read_model_dir(path, verify=verify), threads, providers)
+        return cls(read_model_dir(path, verify=verify), threads, provider, precision)
+
+    def describe(self) -> dict:
+        """Where each graph runs and with what, for reports: {graph: {provider, precision}},
+        the model directory's own precision, and the versions of onnxruntime and its plugins."""
+        return {
+            "graphs": {
+                g: {"provider": p.provider, "precision": p.precision}
+                for g, p in self.placement.items()
+            },
+            "model_precision": self.model.precision,
+            "exact": self.model.precision == "fp32"
+            and all(p.exact for p in self.placement.values()),
+            "versions": versions(self.placement),
+        }
 
     def _fixed(self, graph: str) -> int | None:
         """Queries (head) or columns (grid_head) per call of a static head; None if dynamic."""

@@ -8,6 +8,7 @@ import numpy as np
 import onnxruntime as ort
 
 from .contract import GraphContract
+from .providers import Placement, check_session, session_setup
 
 ARENA_MODES = ("off", "keep", "shrink")
 
@@ -18,8 +19,9 @@ class GraphSession:
     Args:
         path: the .onnx file.
         contract: its contract from the manifest.
-        threads: intra-op threads (None: onnxruntime's default, one per core).
-        providers: onnxruntime execution providers (default: CPU).
+        threads: intra-op threads (None: onnxruntime's default, one per core); also the
+            OpenVINO provider's inference threads.
+        placement: the execution provider and precision (`providers`; default: cpu, fp32).
         arena: onnxruntime's CPU memory arena: "off", "keep" or "shrink" (released after each
             run).
     """
@@ -29,7 +31,7 @@ class GraphSession:
         path: str | Path,
         contract: GraphContract,
         threads: int | None = None,
-        providers: list[str] | None = None,
+        placement: Placement | None = None,
         arena: str = "off",
     ):
         options = ort.SessionOptions()
@@ -56,9 +58,10 @@ class GraphSession:
         # The graphs run one after another: idle threads must not spin between them.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.contract = contract
-        self.session = ort.InferenceSession(
-            str(path), options, providers=providers or ["CPUExecutionProvider"]
-        )
+        self.placement = placement or Placement()
+        providers = session_setup(self.placement, options, threads)
+        self.session = ort.InferenceSession(str(path), options, providers=providers)
+        check_session(self.session, self.placement, contract.name)
         got_in = [i.name for i in self.session.get_inputs()]
         got_out = [o.name for o in self.session.get_outputs()]
         if got_in != contract.input_names or got_out != contract.output_names:

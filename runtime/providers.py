@@ -1,0 +1,260 @@
+"""Where each graph runs: an onnxruntime execution provider and a precision, chosen per graph.
+
+    placement = resolve_placement("openvino", precision="bf16", graphs=("projector", ...))
+    options, providers = session_setup(placement["backbone"], threads=2)
+
+Providers (`--provider`):
+    cpu       onnxruntime's own CPU kernels (the default; fp32 exact)
+    openvino  Intel's OpenVINO provider, the `onnxruntime-ep-openvino` plugin
+              (`pointocc[openvino]`): fp32 (INFERENCE_PRECISION_HINT f32, exact to float32
+              rounding) or bf16 (AMX / AVX-512 BF16 matrix units, approximate)
+    cuda      onnxruntime-gpu's CUDA provider: fp32
+    tensorrt  onnxruntime-gpu's TensorRT provider: fp32 or fp16
+
+A placement spec is a provider name, applied where that provider measured faster than the CPU
+provider (`PREFERRED`; every other graph stays on cpu), or `graph=provider` pairs separated by
+commas, with `*` for every graph (`*=openvino`, `backbone=openvino,head=cpu`).
+
+A provider never falls back silently: one that is not installed or finds no device fails with a
+line that says what to install, sessions are created with onnxruntime's CPU fallback disabled
+(a graph with a node the provider cannot run fails to load instead of running partly on the CPU),
+and each session is checked to hold the provider it asked for.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import onnxruntime as ort
+
+PROVIDERS = ("cpu", "openvino", "cuda", "tensorrt")
+#: Precisions each provider can run an fp32 graph at (the first is its default).
+PRECISIONS = {
+    "cpu": ("fp32",),
+    "openvino": ("fp32", "bf16"),
+    "cuda": ("fp32",),
+    "tensorrt": ("fp32", "fp16"),
+}
+#: onnxruntime's name of each provider.
+ORT_NAMES = {
+    "cpu": "CPUExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+#: The graphs a provider name alone places on it: where it measured faster than the CPU provider
+#: (`python benchmarks/providers.py`; see the README). Every other graph stays on cpu.
+PREFERRED = {
+    "cpu": ("projector", "backbone", "head", "grid_head"),
+    "openvino": ("backbone",),
+    "cuda": ("projector", "backbone", "head", "grid_head"),
+    "tensorrt": ("backbone", "head", "grid_head"),
+}
+#: What to install for each provider.
+INSTALL = {
+    "openvino": "pip install 'pointocc[openvino]' (the onnxruntime-ep-openvino plugin)",
+    "cuda": "install onnxruntime-gpu (a CUDA build of onnxruntime) in place of onnxruntime",
+    "tensorrt": "install onnxruntime-gpu in place of onnxruntime, and TensorRT",
+}
+#: The plugin's registration name in onnxruntime.
+OPENVINO_PLUGIN = "pointocc-openvino"
+_openvino_devices: list | None = None
+
+
+class ProviderError(RuntimeError):
+    """A provider that cannot be used here, or a bad placement; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where one graph runs."""
+
+    provider: str = "cpu"
+    precision: str = "fp32"
+
+    def __post_init__(self) -> None:
+        if self.provider not in PROVIDERS:
+            raise ProviderError(
+                f"unknown provider {self.provider!r}; choose one of {', '.join(PROVIDERS)}"
+            )
+        allowed = PRECISIONS[self.provider]
+        if self.precision not in allowed:
+            hint = {
+                "bf16": "bf16 runs on --provider openvino",
+                "fp16": "fp16 runs on --provider tensorrt",
+            }.get(self.precision, "")
+            raise ProviderError(
+                f"the {self.provider} provider runs fp32 graphs at {' or '.join(allowed)}, not "
+                f"{self.precision!r}" + (f"; {hint}" if hint else "")
+            )
+
+    @property
+    def exact(self) -> bool:
+        return self.precision == "fp32"
+
+    @property
+    def key(self) -> str:
+        """A short name for reports: "onnxruntime_fp32" (the CPU provider), "openvino_bf16"."""
+        return f"{'onnxruntime' if self.provider == 'cpu' else self.provider}_{self.precision}"
+
+
+def parse_placement(spec: str | dict[str, str] | None, graphs: tuple[str, ...]) -> dict[str, str]:
+    """A placement spec -> {graph: provider name} for the given graphs (see the module doc)."""
+    if spec is None or spec == "":
+        return dict.fromkeys(graphs, "cpu")
+    if isinstance(spec, dict):
+        pairs = list(spec.items())
+    elif "=" not in spec:
+        name = spec.strip()
+        if name not in PROVIDERS:
+            raise ProviderError(
+                f"unknown provider {name!r}; choose one of {', '.join(PROVIDERS)}, or give "
+                "graph=provider pairs (e.g. backbone=openvino,head=cpu)"
+            )
+        return {g: name if g in PREFERRED[name] else "cpu" for g in graphs}
+    else:
+        pairs = []
+        for item in spec.split(","):
+            graph, sep, name = item.partition("=")
+            if not sep:
+                raise ProviderError(
+                    f"placement {spec!r}: {item!r} is not graph=provider; write e.g. "
+                    "backbone=openvino,head=cpu or a provider name alone"
+                )
+            pairs.append((graph.strip(), name.strip()))
+    out = dict.fromkeys(graphs, "cpu")
+    for graph, name in pairs:
+        if name not in PROVIDERS:
+            raise ProviderError(f"unknown provider {name!r}; choose one of {', '.join(PROVIDERS)}")
+        if graph == "*":
+            out = dict.fromkeys(graphs, name)
+        elif graph in graphs:
+            out[graph] = name
+        else:
+            raise ProviderError(
+                f"placement names graph {graph!r}; this model has {', '.join(graphs)} (or *)"
+            )
+    return out
+
+
+def resolve_placement(
+    spec: str | dict[str, str] | None, precision: str | None, graphs: tuple[str, ...]
+) -> dict[str, Placement]:
+    """{graph: Placement}: providers from the spec; `precision` (None: fp32) applies to every graph
+    whose provider runs it, the others stay fp32. A reduced precision that no graph's provider
+    runs is an error, never ignored."""
+    names = parse_placement(spec, graphs)
+    precision = precision or "fp32"
+    out = {}
+    for graph, name in names.items():
+        p = precision if precision in PRECISIONS[name] else "fp32"
+        out[graph] = Placement(name, p)
+    if precision != "fp32" and all(pl.precision == "fp32" for pl in out.values()):
+        Placement(next(iter(names.values()), "cpu"), precision)  # raises with the reason
+    return out
+
+
+def _openvino() -> list:
+    """The OpenVINO plugin's CPU devices, registering the plugin with onnxruntime once."""
+    global _openvino_devices
+    if _openvino_devices is not None:
+        return _openvino_devices
+    try:
+        import onnxruntime_ep_openvino as plugin
+    except ImportError:
+        raise ProviderError(
+            f"the openvino provider is not installed: {INSTALL['openvino']}"
+        ) from None
+    try:
+        ort.register_execution_provider_library(OPENVINO_PLUGIN, plugin.get_library_path())
+    except Exception as err:  # already registered by this process is fine
+        if "already registered" not in str(err).lower():
+            raise ProviderError(
+                f"the openvino plugin failed to load into onnxruntime {ort.__version__} ({err}); "
+                "it needs onnxruntime >= 1.23"
+            ) from None
+    devices = [
+        d
+        for d in ort.get_ep_devices()
+        if d.ep_name == plugin.get_ep_name() and d.ep_metadata.get("ov_device") == "CPU"
+    ]
+    if not devices:
+        raise ProviderError("the openvino plugin is installed but found no CPU device here")
+    _openvino_devices = devices
+    return devices
+
+
+def check_available(provider: str) -> None:
+    """Raise ProviderError (saying what to install) unless the provider can run here."""
+    if provider == "cpu":
+        return
+    if provider == "openvino":
+        _openvino()
+        return
+    if ORT_NAMES[provider] not in ort.get_available_providers():
+        raise ProviderError(
+            f"the {provider} provider is not in this onnxruntime {ort.__version__} (it has "
+            f"{', '.join(ort.get_available_providers())}): {INSTALL[provider]}"
+        )
+
+
+def session_setup(
+    placement: Placement, options: ort.SessionOptions, threads: int | None = None
+) -> list | None:
+    """Configure `options` for a placement; returns the `providers` argument of
+    ort.InferenceSession (None where the provider was added to the options)."""
+    check_available(placement.provider)
+    if placement.provider != "cpu":
+        options.add_session_config_entry("session.disable_cpu_ep_fallback", "1")
+    if placement.provider == "openvino":
+        hint = {"fp32": "f32", "bf16": "bf16"}[placement.precision]
+        cpu: dict[str, Any] = {"INFERENCE_PRECISION_HINT": hint}  # its own default is bf16
+        if threads:
+            cpu["INFERENCE_NUM_THREADS"] = threads
+        options.add_provider_for_devices(_openvino(), {"load_config": json.dumps({"CPU": cpu})})
+        return None
+    if placement.provider == "tensorrt":
+        trt = {"trt_fp16_enable": "1" if placement.precision == "fp16" else "0"}
+        return [(ORT_NAMES["tensorrt"], trt), ORT_NAMES["cuda"], ORT_NAMES["cpu"]]
+    if placement.provider == "cuda":
+        return [ORT_NAMES["cuda"], ORT_NAMES["cpu"]]
+    return [ORT_NAMES["cpu"]]
+
+
+def check_session(session: ort.InferenceSession, placement: Placement, graph: str) -> None:
+    """The session's first provider must be the one asked for (onnxruntime drops an unusable
+    provider with only a warning)."""
+    got = session.get_providers()
+    if not got or got[0] != ORT_NAMES[placement.provider]:
+        raise ProviderError(
+            f"{graph}: asked for the {placement.provider} provider but onnxruntime gave "
+            f"{got}; {INSTALL.get(placement.provider, '')}"
+        )
+
+
+def versions(placements: dict[str, Placement]) -> dict[str, str]:
+    """onnxruntime's version and that of every provider plugin in use."""
+    out = {"onnxruntime": ort.__version__}
+    if any(p.provider == "openvino" for p in placements.values()):
+        dev = _openvino()[0]
+        out["onnxruntime-ep-openvino"] = dev.ep_metadata.get("version", "?")
+        out["openvino_device"] = dev.ep_metadata.get("FULL_DEVICE_NAME", "?")
+    return out
+
+
+__all__ = [
+    "INSTALL",
+    "PRECISIONS",
+    "PREFERRED",
+    "PROVIDERS",
+    "Placement",
+    "ProviderError",
+    "check_available",
+    "check_session",
+    "parse_placement",
+    "resolve_placement",
+    "session_setup",
+    "versions",
+]

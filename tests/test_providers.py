@@ -1,0 +1,174 @@
+"""Execution providers: placement specs, precisions, clear errors, no silent fallback, and the
+OpenVINO provider for real where its plugin is installed."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+import pointocc_runtime.providers as providers
+from pointocc.cli import main as cli
+from pointocc_runtime.pipeline import Pipeline
+from pointocc_runtime.providers import (
+    Placement,
+    ProviderError,
+    check_session,
+    parse_placement,
+    resolve_placement,
+)
+from pointocc_runtime.synthetic import toy_sweep
+
+SEG = ("projector", "backbone", "head")
+OCC = ("projector", "backbone", "head", "grid_head")
+HAS_OPENVINO = True
+try:
+    providers.check_available("openvino")
+except ProviderError:
+    HAS_OPENVINO = False
+needs_openvino = pytest.mark.skipif(not HAS_OPENVINO, reason="onnxruntime-ep-openvino missing")
+#: OpenVINO's fp32 kernels sum in other orders than onnxruntime's: float32 rounding, about 3e-6
+#: relative on the backbone's outputs (nano-seg, 20k points); bf16 keeps 8 mantissa bits.
+OPENVINO_FP32_MAX_REL = 1e-4
+OPENVINO_BF16_MIN_REL = 1e-3
+
+
+@pytest.mark.parametrize(
+    "spec, graphs, expected",
+    [
+        (None, SEG, dict.fromkeys(SEG, "cpu")),
+        ("cpu", OCC, dict.fromkeys(OCC, "cpu")),
+        # a provider alone: the graphs it measured faster on
+        ("openvino", OCC, {"projector": "cpu", "backbone": "openvino", "head": "cpu",
+                           "grid_head": "cpu"}),
+        ("*=openvino", SEG, dict.fromkeys(SEG, "openvino")),
+        ("*=openvino,head=cpu", SEG, {"projector": "openvino", "backbone": "openvino",
+                                      "head": "cpu"}),
+        ("backbone=tensorrt", SEG, {"projector": "cpu", "backbone": "tensorrt", "head": "cpu"}),
+        ({"head": "cuda"}, SEG, {"projector": "cpu", "backbone": "cpu", "head": "cuda"}),
+    ],
+)  # fmt: skip
+def test_placement_specs(spec, graphs, expected):
+    assert parse_placement(spec, graphs) == expected
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("gpu", "unknown provider 'gpu'; choose one of cpu, openvino, cuda, tensorrt"),
+        ("backbone=npu", "unknown provider 'npu'"),
+        ("grid_head=openvino", "names graph 'grid_head'; this model has projector, backbone, head"),
+        ("backbone=openvino,head", "'head' is not graph=provider"),
+    ],
+)
+def test_bad_placement_specs_say_what_is_allowed(spec, match):
+    with pytest.raises(ProviderError, match=match):
+        parse_placement(spec, SEG)
+
+
+def test_precision_applies_where_the_provider_runs_it_and_is_never_ignored():
+    placed = resolve_placement("openvino", "bf16", OCC)
+    assert placed["backbone"] == Placement("openvino", "bf16")
+    assert all(placed[g] == Placement("cpu", "fp32") for g in ("projector", "head", "grid_head"))
+    assert not placed["backbone"].exact and placed["head"].exact
+    # a reduced precision that no placed provider runs is an error, not a quiet fp32 run
+    with pytest.raises(ProviderError, match="not 'bf16'; bf16 runs on --provider openvino"):
+        resolve_placement("cpu", "bf16", SEG)
+    with pytest.raises(ProviderError, match="not 'fp16'; fp16 runs on --provider tensorrt"):
+        resolve_placement("*=openvino", "fp16", SEG)
+    with pytest.raises(ProviderError, match="fp32 or fp16, not 'bf16'"):
+        Placement("tensorrt", "bf16")
+
+
+@pytest.mark.skipif(
+    "CUDAExecutionProvider" in ort.get_available_providers(), reason="CUDA is available here"
+)
+def test_a_missing_gpu_provider_fails_with_what_to_install(exported):
+    path, _ = exported("nano-seg")
+    for spec in ("cuda", "*=tensorrt"):
+        with pytest.raises(
+            ProviderError, match="not in this onnxruntime .*install onnxruntime-gpu"
+        ):
+            Pipeline.from_dir(path, provider=spec)
+
+
+def test_a_missing_openvino_plugin_fails_with_what_to_install(exported, monkeypatch):
+    path, _ = exported("nano-seg")
+    monkeypatch.setattr(providers, "_openvino_devices", None)
+    monkeypatch.setitem(sys.modules, "onnxruntime_ep_openvino", None)  # import fails
+    with pytest.raises(ProviderError, match=r"not installed: pip install 'pointocc\[openvino\]'"):
+        Pipeline.from_dir(path, provider="openvino")
+
+
+def test_a_session_that_did_not_get_its_provider_is_refused():
+    """onnxruntime drops an unusable provider with a warning and runs on the CPU: the session's
+    provider list is checked after creation."""
+
+    class Fallen:
+        def get_providers(self):
+            return ["CPUExecutionProvider"]
+
+    check_session(Fallen(), Placement("cpu"), "head")
+    with pytest.raises(ProviderError, match="head: asked for the cuda provider but onnxruntime"):
+        check_session(Fallen(), Placement("cuda"), "head")
+
+
+def test_cli_errors_are_one_line_and_reports_say_where_graphs_ran(exported, tmp_path, capsys):
+    path, _ = exported("nano-seg")
+    out = tmp_path / "labels.bin"
+    assert cli(["infer", "--model", str(path), "--out", str(out), "--precision", "bf16"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "pointocc infer: error: the cpu provider runs fp32 graphs at fp32, not 'bf16'; bf16 runs "
+        "on --provider openvino"
+    ]
+    assert not out.exists()
+    assert cli(["bench", "--model", str(path), "--runs", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["runtime"]["graphs"] == {g: {"provider": "cpu", "precision": "fp32"} for g in SEG}
+    assert doc["runtime"]["exact"] is True
+    assert doc["runtime"]["versions"]["onnxruntime"] == ort.__version__
+
+
+# -- the OpenVINO provider, for real -----------------------------------------------------------
+
+
+@needs_openvino
+def test_openvino_runs_every_graph_and_fp32_matches_the_cpu_provider(exported):
+    """Every graph of nano-seg on OpenVINO (CPU fallback disabled, so no node ran elsewhere):
+    fp32 logits within OPENVINO_FP32_MAX_REL of the CPU provider's; bf16 measurably different
+    (it really ran at reduced precision) yet the same labels on most points."""
+    path, _ = exported("nano-seg")
+    points = toy_sweep(6000, seed=3)
+    cpu = Pipeline.from_dir(path, threads=2)
+    ref_labels, ref = cpu.segment(points, return_logits=True)
+    fp32 = Pipeline.from_dir(path, threads=2, provider="*=openvino")
+    for name, session in fp32.sessions.items():
+        assert session.session.get_providers()[0] == "OpenVINOExecutionProvider", name
+    labels, logits = fp32.segment(points, return_logits=True)
+    rel = np.abs(logits - ref).max() / np.abs(ref).max()
+    assert rel <= OPENVINO_FP32_MAX_REL
+    assert (labels == ref_labels).mean() > 0.999
+    doc = fp32.describe()
+    assert doc["exact"] and doc["graphs"]["head"] == {"provider": "openvino", "precision": "fp32"}
+    assert doc["versions"]["onnxruntime-ep-openvino"]
+
+    bf16 = Pipeline.from_dir(path, threads=2, provider="*=openvino", precision="bf16")
+    labels, logits = bf16.segment(points, return_logits=True)
+    assert np.abs(logits - ref).max() / np.abs(ref).max() > OPENVINO_BF16_MIN_REL
+    assert (labels == ref_labels).mean() > 0.9
+    assert not bf16.describe()["exact"]
+
+
+@needs_openvino
+def test_parity_on_openvino_holds_the_exact_thresholds(exported, capsys):
+    path, _ = exported("nano-seg")
+    code = cli(["parity", "--model", str(path), "--provider", "openvino", "--repeats", "2",
+                "--json"])  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    assert code == 0 and doc["passed"] and doc["precision"] == "fp32"
+    assert doc["runtime"]["graphs"]["backbone"] == {"provider": "openvino", "precision": "fp32"}
+    assert doc["graphs"]["backbone"]["max_rel"] <= 1e-4
