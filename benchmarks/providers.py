@@ -43,7 +43,8 @@ def frame_feeds(pipeline: Pipeline, points: np.ndarray) -> dict[str, tuple[dict,
         feeds["grid_head"] = ({**pipeline._feed("grid_head", tpv), **columns}, calls)
         return feeds
     chunk = pipeline.model.query_chunk
-    head = {**pipeline._feed("head", tpv), **point_tables(prepared.queries[:chunk], pipeline.config)}
+    tables = point_tables(prepared.queries[:chunk], pipeline.config)
+    head = {**pipeline._feed("head", tpv), **tables}
     feeds["head"] = (head, -(-len(prepared.queries) // chunk))
     return feeds
 
