@@ -45,12 +45,15 @@ ORT_NAMES = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 #: The graphs a provider name alone places on it: where it measured faster than the CPU provider
-#: (`python benchmarks/providers.py`; see the README). Every other graph stays on cpu.
+#: (`python benchmarks/providers.py`; see the README). Every other graph stays on cpu. OpenVINO,
+#: paper models on real sweeps, fp32 / bf16: backbone 1.30-1.42x / 3.97-4.22x, projector
+#: 1.08-1.24x / 2.15-3.09x; the point head (0.99x / 1.27x) and the grid head (0.75x / 0.67x)
+#: stay on cpu. CUDA and TensorRT are unmeasured: every graph they can hold.
 PREFERRED = {
     "cpu": ("projector", "backbone", "head", "grid_head"),
-    "openvino": ("backbone",),
+    "openvino": ("projector", "backbone"),
     "cuda": ("projector", "backbone", "head", "grid_head"),
-    "tensorrt": ("backbone", "head", "grid_head"),
+    "tensorrt": ("projector", "backbone", "head", "grid_head"),
 }
 #: What to install for each provider.
 INSTALL = {

@@ -38,6 +38,7 @@ PARITY_KEYS = {
     "rewrite",
     "end_to_end",
     "precision",
+    "runtime",
 }
 BENCH_KEYS = {
     "stages",
@@ -48,6 +49,7 @@ BENCH_KEYS = {
     "runs",
     "macs",
     "gflop_per_s",
+    "runtime",
 }
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -259,6 +261,11 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
     assert doc["threads_equal"] is True
     assert doc["passed"] is True
     assert doc["points"] == len(read_nuscenes(sweep_file))
+    # where the graphs ran: the CPU provider in fp32 unless asked otherwise
+    assert doc["runtime"]["graphs"] == {
+        g: {"provider": "cpu", "precision": "fp32"} for g in ("projector", "backbone", "head")
+    }
+    assert doc["runtime"]["exact"] is True
 
 
 # -- bench ---------------------------------------------------------------------------------------
@@ -376,6 +383,10 @@ def test_eval_of_a_model_directory_equals_eval_of_its_checkpoint(tmp_path, capsy
     b = run_json(capsys, ["eval", "--model", out, "--data", "synthetic:2", "--json"])
     assert a["task"] == b["task"] == "seg"
     assert b["miou"] == pytest.approx(a["miou"], abs=1e-3)
+    assert "runtime" not in a and b["runtime"]["exact"] is True  # where the ONNX graphs ran
+    rc, _, err = run_main(["eval", "--checkpoint", ckpt, "--data", "synthetic:2", "--provider",
+                           "openvino"])  # fmt: skip
+    assert rc == 2 and "choose how an exported --model runs" in error_line(err, "eval")
 
 
 # -- errors --------------------------------------------------------------------------------------

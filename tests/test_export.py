@@ -11,6 +11,7 @@ from onnx import helper
 from pointocc_export.checks import GraphCheckError, check_graph, lint_operators
 from pointocc_export.exporter import ExportError, export_model
 from pointocc_export.parity import MAX_REL, compare
+from pointocc_export.tensorrt import tensorrt_problems
 from pointocc_export.weights import build_model
 from pointocc_runtime.config import PLANES, PointOccConfig, get_config
 from pointocc_runtime.contract import contracts, graph_names
@@ -270,3 +271,33 @@ def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, na
         for a, b in zip(_reference_outputs(onx, feeds[g]), ours):
             stats = compare(np.asarray(a), b)
             assert stats["max_rel"] < 1e-5, (g, stats)
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_every_graph_meets_tensorrt_10s_documented_operator_support(exported, name):
+    path, _ = exported(name)
+    for graph in graph_names(get_config(name)):
+        assert tensorrt_problems(onnx.load(str(path / f"{graph}.onnx"))) == [], graph
+
+
+def test_the_tensorrt_check_reports_what_its_parser_rejects():
+    from onnx import TensorProto
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, 3])
+    i = helper.make_tensor_value_info("i", TensorProto.INT64, [2, 1])
+    u = helper.make_tensor_value_info("u", TensorProto.FLOAT, [2, 3])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [None])
+    nodes = [
+        helper.make_node("ScatterND", ["x", "i", "u"], ["s"], reduction="max", name="scatter"),
+        helper.make_node("Unique", ["x"], ["q"], name="unique"),
+        helper.make_node("Shape", ["x"], ["shape"], name="shape"),
+        helper.make_node("ReduceSum", ["x", "shape"], ["y"], name="sum"),
+    ]
+    graph = helper.make_graph(nodes, "g", [x, i, u], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    problems = tensorrt_problems(model)
+    assert problems == [
+        "scatter (ScatterND): reduction=b'max' is not supported",
+        "unique (Unique): not in TensorRT 10's supported operators",
+        "sum (ReduceSum): `axes` must be an initializer, got a computed tensor",
+    ]

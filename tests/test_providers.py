@@ -42,7 +42,7 @@ OPENVINO_BF16_MIN_REL = 1e-3
         (None, SEG, dict.fromkeys(SEG, "cpu")),
         ("cpu", OCC, dict.fromkeys(OCC, "cpu")),
         # a provider alone: the graphs it measured faster on
-        ("openvino", OCC, {"projector": "cpu", "backbone": "openvino", "head": "cpu",
+        ("openvino", OCC, {"projector": "openvino", "backbone": "openvino", "head": "cpu",
                            "grid_head": "cpu"}),
         ("*=openvino", SEG, dict.fromkeys(SEG, "openvino")),
         ("*=openvino,head=cpu", SEG, {"projector": "openvino", "backbone": "openvino",
@@ -71,8 +71,8 @@ def test_bad_placement_specs_say_what_is_allowed(spec, match):
 
 def test_precision_applies_where_the_provider_runs_it_and_is_never_ignored():
     placed = resolve_placement("openvino", "bf16", OCC)
-    assert placed["backbone"] == Placement("openvino", "bf16")
-    assert all(placed[g] == Placement("cpu", "fp32") for g in ("projector", "head", "grid_head"))
+    assert placed["backbone"] == placed["projector"] == Placement("openvino", "bf16")
+    assert all(placed[g] == Placement("cpu", "fp32") for g in ("head", "grid_head"))
     assert not placed["backbone"].exact and placed["head"].exact
     # a reduced precision that no placed provider runs is an error, not a quiet fp32 run
     with pytest.raises(ProviderError, match="not 'bf16'; bf16 runs on --provider openvino"):
