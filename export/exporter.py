@@ -1,9 +1,10 @@
 """`pointocc export`: a PointOcc model -> a model directory of checked ONNX graphs.
 
 Everything is written into a temporary directory beside the target and renamed into place at the
-end, so an interrupted export leaves nothing half-written. Each graph is exported from the very
-module the PyTorch model runs, checked (checker, operator lint, contract), run once in
-onnxruntime against PyTorch, hashed and described in manifest.json.
+end, so an interrupted export leaves nothing half-written. Each graph is exported from its exact
+rewrite of the faithful model (`pointocc.model.deploy`, built by `PointOcc.graphs`), checked
+(checker, operator lint, contract), run once in onnxruntime against PyTorch, hashed and described
+in manifest.json.
 """
 
 from __future__ import annotations
@@ -38,9 +39,8 @@ from .parity import graph_parity, torch_reference
 from .quantize import BACKBONE_POINTWISE, PRECISIONS, QUANTISED_GRAPHS, quantise_graph
 from .weights import fingerprint
 
-#: opset 18: the first with ScatterElements(reduction="max") (the projector's pooling), and
-#: GridSample still named "bilinear" (opset 16-19), which avoids TensorRT's reported opset-20
-#: GridSample defect (NVIDIA/TensorRT#4646). See the README.
+#: opset 18: the graphs need 17 (LayerNormalization as one operator), and 18 is widely
+#: supported by other runtimes (TensorRT 10 parses opsets 9-20). See the README.
 DEFAULT_OPSET = 18
 SUPPORTED_OPSETS = (18, 19, 20)
 #: Points of the generated sweep used as example input and for the parity check at export.
