@@ -44,16 +44,21 @@ ORT_NAMES = {
     "cuda": "CUDAExecutionProvider",
     "tensorrt": "TensorrtExecutionProvider",
 }
-#: The graphs a provider name alone places on it: where it measured faster than the CPU provider
-#: (`python benchmarks/providers.py`; see the README). Every other graph stays on cpu. OpenVINO,
-#: paper models on real sweeps, fp32 / bf16: backbone 1.30-1.42x / 3.97-4.22x, projector
-#: 1.08-1.24x / 2.15-3.09x; the point head (0.99x / 1.27x) and the grid head (0.75x / 0.67x)
-#: stay on cpu. CUDA and TensorRT are unmeasured: every graph they can hold.
+#: The graphs a provider name alone places on it, per precision: where it measured faster than the
+#: CPU provider (`python benchmarks/providers.py`; see the README). Every other graph stays on
+#: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.30-1.42x / 3.97-4.22x,
+#: projector 1.08-1.24x / 2.15-3.09x; the point head (0.99x / 1.27x) and the grid head (0.75x /
+#: 0.67x) stay on cpu, and so does the fp32 projector, whose small gain costs 1.26 GB of peak
+#: memory on `occ` (3.68 GB instead of 2.42 GB; 2.73 GB in bf16). CUDA and TensorRT are
+#: unmeasured: every graph they can hold.
+ALL_GRAPHS = ("projector", "backbone", "head", "grid_head")
 PREFERRED = {
-    "cpu": ("projector", "backbone", "head", "grid_head"),
-    "openvino": ("projector", "backbone"),
-    "cuda": ("projector", "backbone", "head", "grid_head"),
-    "tensorrt": ("projector", "backbone", "head", "grid_head"),
+    ("cpu", "fp32"): ALL_GRAPHS,
+    ("openvino", "fp32"): ("backbone",),
+    ("openvino", "bf16"): ("projector", "backbone"),
+    ("cuda", "fp32"): ALL_GRAPHS,
+    ("tensorrt", "fp32"): ALL_GRAPHS,
+    ("tensorrt", "fp16"): ALL_GRAPHS,
 }
 #: What to install for each provider.
 INSTALL = {
@@ -103,8 +108,11 @@ class Placement:
         return f"{'onnxruntime' if self.provider == 'cpu' else self.provider}_{self.precision}"
 
 
-def parse_placement(spec: str | dict[str, str] | None, graphs: tuple[str, ...]) -> dict[str, str]:
-    """A placement spec -> {graph: provider name} for the given graphs (see the module doc)."""
+def parse_placement(
+    spec: str | dict[str, str] | None, graphs: tuple[str, ...], precision: str = "fp32"
+) -> dict[str, str]:
+    """A placement spec -> {graph: provider name} for the given graphs (see the module doc); a
+    provider name alone places the graphs `PREFERRED` lists for it at `precision`."""
     if spec is None or spec == "":
         return dict.fromkeys(graphs, "cpu")
     if isinstance(spec, dict):
@@ -116,7 +124,8 @@ def parse_placement(spec: str | dict[str, str] | None, graphs: tuple[str, ...]) 
                 f"unknown provider {name!r}; choose one of {', '.join(PROVIDERS)}, or give "
                 "graph=provider pairs (e.g. backbone=openvino,head=cpu)"
             )
-        return {g: name if g in PREFERRED[name] else "cpu" for g in graphs}
+        preferred = PREFERRED.get((name, precision), PREFERRED[(name, PRECISIONS[name][0])])
+        return {g: name if g in preferred else "cpu" for g in graphs}
     else:
         pairs = []
         for item in spec.split(","):
@@ -148,8 +157,8 @@ def resolve_placement(
     """{graph: Placement}: providers from the spec; `precision` (None: fp32) applies to every graph
     whose provider runs it, the others stay fp32. A reduced precision that no graph's provider
     runs is an error, never ignored."""
-    names = parse_placement(spec, graphs)
     precision = precision or "fp32"
+    names = parse_placement(spec, graphs, precision)
     out = {}
     for graph, name in names.items():
         p = precision if precision in PRECISIONS[name] else "fp32"

@@ -41,8 +41,8 @@ OPENVINO_BF16_MIN_REL = 1e-3
     [
         (None, SEG, dict.fromkeys(SEG, "cpu")),
         ("cpu", OCC, dict.fromkeys(OCC, "cpu")),
-        # a provider alone: the graphs it measured faster on
-        ("openvino", OCC, {"projector": "openvino", "backbone": "openvino", "head": "cpu",
+        # a provider alone: the graphs it measured faster on (fp32: the backbone only)
+        ("openvino", OCC, {"projector": "cpu", "backbone": "openvino", "head": "cpu",
                            "grid_head": "cpu"}),
         ("*=openvino", SEG, dict.fromkeys(SEG, "openvino")),
         ("*=openvino,head=cpu", SEG, {"projector": "openvino", "backbone": "openvino",
@@ -53,6 +53,14 @@ OPENVINO_BF16_MIN_REL = 1e-3
 )  # fmt: skip
 def test_placement_specs(spec, graphs, expected):
     assert parse_placement(spec, graphs) == expected
+
+
+def test_a_provider_alone_places_what_it_measured_faster_at_that_precision():
+    """OpenVINO's bf16 projector is 2-3x faster; its fp32 one gains little and costs memory."""
+    assert parse_placement("openvino", SEG, "bf16") == {
+        "projector": "openvino", "backbone": "openvino", "head": "cpu"
+    }  # fmt: skip
+    assert parse_placement("openvino", SEG, "fp32")["projector"] == "cpu"
 
 
 @pytest.mark.parametrize(
