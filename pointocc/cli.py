@@ -63,7 +63,7 @@ def _pipeline(args: argparse.Namespace):
 
     return Pipeline.from_dir(
         args.model, threads=getattr(args, "threads", None), provider=args.provider,
-        precision=args.runtime_precision,
+        precision=args.precision,
     )  # fmt: skip
 
 
@@ -197,7 +197,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     if args.model:
         model = _pipeline(args)
-    elif args.provider != "cpu" or args.runtime_precision != "fp32":
+    elif args.provider != "cpu" or args.precision != "fp32":
         raise ValueError("--provider and --precision choose how an exported --model runs; a "
                          "--checkpoint is evaluated in PyTorch")  # fmt: skip
     else:
@@ -224,7 +224,7 @@ def _add_points(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_provider(p: argparse.ArgumentParser, dest: str = "runtime_precision") -> None:
+def _add_provider(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--provider", default="cpu", metavar="SPEC",
         help="where the graphs run: cpu (default), openvino, cuda, tensorrt (that provider on "
@@ -232,7 +232,7 @@ def _add_provider(p: argparse.ArgumentParser, dest: str = "runtime_precision") -
         "backbone=openvino,head=cpu (* = every graph); never falls back silently",
     )  # fmt: skip
     p.add_argument(
-        "--precision", dest=dest, default="fp32", choices=["fp32", "bf16", "fp16"],
+        "--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
         help="fp32: exact (default); bf16 on openvino, fp16 on tensorrt (faster, approximate; "
         "graphs on other providers stay fp32)",
     )  # fmt: skip
@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_points(p)
     p.add_argument("--checkpoint", default=None, help="weights the directory was exported from")
     p.add_argument("--repeats", type=int, default=5, help="onnxruntime runs for determinism")
-    _add_provider(p, dest="precision")
+    _add_provider(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_parity)
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -295,6 +296,8 @@ def fresh(config: PointOccConfig, seed: int = 0) -> PointOcc:
 
 def main(model_dirs: list[str]) -> int:
     torch.set_grad_enabled(False)
+    # spconv 2.3.8 indexes tensors with a list, which torch deprecates: one warning per pool call
+    warnings.filterwarnings("ignore", "Using a non-tuple sequence", UserWarning)
     t0 = time.perf_counter()
     checked = 0
     reals = real_clouds()
