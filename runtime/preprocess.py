@@ -199,7 +199,7 @@ def occupancy_queries(config: PointOccConfig) -> np.ndarray:
         (x slowest, z fastest); e.g. 256 * 256 * 20 = 1,310,720 rows for OpenOccupancy.
     """
     # The original holds the range in float32: its voxel size is the float32 extent over the
-    # grid size, and the centres are float64 from there (up to 1.5e-6 m from a float64 range).
+    # grid size, and the centres are float64 from there (up to 7.6e-7 m from a float64 range).
     lo32 = np.asarray(config.occ_range[:3], np.float32)
     hi32 = np.asarray(config.occ_range[3:], np.float32)
     size = np.asarray(config.occ_coarse_size)
