@@ -45,7 +45,7 @@ ORT_NAMES = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 #: The graphs a provider name alone places on it, per precision: where it measured faster than the
-#: CPU provider (`python benchmarks/providers.py`; see the README). Every other graph stays on
+#: CPU provider (`python benchmarks/providers.py`; docs/performance.md). Every other graph stays on
 #: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.30-1.42x / 3.97-4.22x,
 #: projector 1.08-1.24x / 2.15-3.09x; the point head (0.99x / 1.27x) and the grid head (0.75x /
 #: 0.67x) stay on cpu, and so does the fp32 projector, whose small gain costs 1.26 GB of peak
@@ -193,9 +193,25 @@ def _openvino() -> list:
         if d.ep_name == plugin.get_ep_name() and d.ep_metadata.get("ov_device") == "CPU"
     ]
     if not devices:
-        raise ProviderError("the openvino plugin is installed but found no CPU device here")
+        cpus = [d.device.vendor for d in ort.get_ep_devices() if d.ep_name == ORT_NAMES["cpu"]]
+        vendor = cpus[0] if cpus else "unknown"
+        raise ProviderError(
+            f"the openvino plugin is installed but offers no device on this {vendor} CPU: "
+            f"onnxruntime-ep-openvino {_plugin_version()} enumerates Intel devices only "
+            "(OpenVINO itself runs on other x86 CPUs; microsoft/onnxruntime#31981); use "
+            "--provider cpu here"
+        )
     _openvino_devices = devices
     return devices
+
+
+def _plugin_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("onnxruntime-ep-openvino")
+    except PackageNotFoundError:
+        return "(unknown version)"
 
 
 def check_available(provider: str) -> None:

@@ -24,12 +24,12 @@ from pointocc_runtime.synthetic import toy_sweep
 
 SEG = ("projector", "backbone", "head")
 OCC = ("projector", "backbone", "head", "grid_head")
-HAS_OPENVINO = True
 try:
     providers.check_available("openvino")
-except ProviderError:
-    HAS_OPENVINO = False
-needs_openvino = pytest.mark.skipif(not HAS_OPENVINO, reason="onnxruntime-ep-openvino missing")
+    NO_OPENVINO = ""
+except ProviderError as err:
+    NO_OPENVINO = str(err)
+needs_openvino = pytest.mark.skipif(bool(NO_OPENVINO), reason=NO_OPENVINO or "-")
 #: OpenVINO's fp32 kernels sum in other orders than onnxruntime's: float32 rounding, about 3e-6
 #: relative on the backbone's outputs (nano-seg, 20k points); bf16 keeps 8 mantissa bits.
 OPENVINO_FP32_MAX_REL = 1e-4
