@@ -10,6 +10,7 @@ in manifest.json.
 from __future__ import annotations
 
 import json
+import os
 import resource
 import shutil
 import tempfile
@@ -26,7 +27,13 @@ import pointocc
 from pointocc.model import PointOcc
 from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.contract import DEFAULT_CHUNK, DEFAULT_GRID_CHUNK, contracts, graph_names
-from pointocc_runtime.model_dir import FORMAT, FORMAT_VERSION, MANIFEST, sha256_file
+from pointocc_runtime.model_dir import (
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST,
+    read_model_dir,
+    sha256_file,
+)
 from pointocc_runtime.pipeline import Pipeline, padded, projector_feed
 from pointocc_runtime.preprocess import PreparedPoints, prepare_points
 from pointocc_runtime.sampling import grid_tables, point_tables
@@ -40,9 +47,13 @@ from .quantize import BACKBONE_POINTWISE, PRECISIONS, QUANTISED_GRAPHS, quantise
 from .weights import fingerprint
 
 #: opset 18: the graphs need 17 (LayerNormalization as one operator), and 18 is widely
-#: supported by other runtimes (TensorRT 10 parses opsets 9-20). See the README.
+#: supported by other runtimes (TensorRT 10 parses opsets 9-20). See docs/graphs.md.
 DEFAULT_OPSET = 18
 SUPPORTED_OPSETS = (18, 19, 20)
+#: Name parts of an export's temporary folders beside the target (`.NAME.partial-XXXX` while
+#: writing, `.NAME.old-XXXX` while replacing), each holding its process id in OWNER; the next
+#: export of the same target removes those whose process is gone.
+PARTIAL, OLD, OWNER = ".partial-", ".old-", ".owner"
 #: Points of the generated sweep used as example input and for the parity check at export.
 EXAMPLE_POINTS = 20_000
 
@@ -88,12 +99,17 @@ def export_model(
     if grid_chunk < 2:
         raise ExportError(f"--grid-chunk must be at least 2 columns, got {grid_chunk}")
     out = Path(out_dir).resolve()
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"--out {out} is a file; pass a directory path (it is created)")
     if out.exists() and not (out / MANIFEST).is_file() and any(out.iterdir()):
         raise ExportError(
             f"{out} exists and is not a pointocc model directory; refusing to replace it"
         )
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
+    remove_stale(out)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}{PARTIAL}"))
+    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's 0700, as any folder the user makes
+    (tmp / OWNER).write_text(str(os.getpid()))
     try:
         manifest = _export_into(
             model, tmp, opset, chunk, grid_chunk, static_head, precision, points, weights, log
@@ -199,7 +215,7 @@ def _export_into(
     _write_json(tmp / MANIFEST, manifest)
 
     log(f"parity against PyTorch on a {len(points):,}-point sweep ...")
-    pipeline = Pipeline.from_dir(tmp)
+    pipeline = Pipeline(read_model_dir(tmp, unfinished=True))
     doc = graph_parity(pipeline, torch_reference(model, points, chunk))
     manifest["parity"] = {"points": int(len(points)), **doc}
     manifest["export"] = {
@@ -216,6 +232,39 @@ def _export_into(
     return manifest
 
 
+def current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale(out: Path) -> list[Path]:
+    """Remove the temporary folders of earlier exports of `out` that were killed before they
+    finished (their owner process is gone); returns what was removed."""
+    removed = []
+    for prefix in (PARTIAL, OLD):
+        for folder in out.parent.glob(f".{out.name}{prefix}*"):
+            owner = folder / OWNER
+            try:
+                pid = int(owner.read_text()) if owner.is_file() else None
+            except (OSError, ValueError):
+                pid = None
+            if folder.is_dir() and (pid is None or not _alive(pid)):
+                shutil.rmtree(folder, ignore_errors=True)
+                removed.append(folder)
+    return removed
+
+
 def _write_json(path: Path, doc: dict) -> None:
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
@@ -226,8 +275,10 @@ def _replace_dir(src: Path, dst: Path) -> None:
     """Move src to dst; an earlier dst is moved aside first and removed after."""
     old = None
     if dst.exists():
-        old = Path(tempfile.mkdtemp(dir=dst.parent, prefix=f".{dst.name}.old-"))
+        old = Path(tempfile.mkdtemp(dir=dst.parent, prefix=f".{dst.name}{OLD}"))
+        (old / OWNER).write_text(str(os.getpid()))
         dst.rename(old / dst.name)
+    (src / OWNER).unlink(missing_ok=True)
     src.rename(dst)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)

@@ -67,9 +67,19 @@ def export_graph(
         contextlib.redirect_stdout(quiet),
         warnings.catch_warnings(),
     ):
-        warnings.simplefilter("ignore")
+        # Only the two warnings every export raises are silenced; anything else is shown.
+        # Inputs that share a contract axis name share one Dim, which the exporter reports
+        # once per extra input ("The axis name: N will not be used ...").
+        warnings.filterwarnings(
+            "ignore", message=r"# The axis name: .* will not be used", category=UserWarning
+        )
+        # torch.export's own use of a pytree API that torch 2.13 deprecates.
+        warnings.filterwarnings(
+            "ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+            category=FutureWarning,
+        )  # fmt: skip
         program = torch.onnx.export(
-            Flat(module),
+            Flat(module).eval(),
             tuple(example),
             dynamo=True,
             opset_version=opset,

@@ -16,11 +16,26 @@ from pointocc_runtime.config import PRESETS, ConfigError, get_config
 from pointocc_runtime.contract import DEFAULT_CHUNK, DEFAULT_GRID_CHUNK
 from pointocc_runtime.preprocess import PointsError
 
+from . import __version__
+
+
+def _progress(args: argparse.Namespace, label: str, total: int | None = None):
+    """A progress line on a terminal's stderr; silent with --json or when not a terminal."""
+    from .progress import Progress
+
+    return Progress(label, total, enabled=False if getattr(args, "json", False) else None)
+
 
 def _cmd_info(args: argparse.Namespace) -> int:
+    if args.model:
+        from .card import format_card, model_card
+
+        card = model_card(args.model)
+        print(json.dumps(card, indent=2) if args.json else format_card(card))
+        return 0
     from .info import format_info, info
 
-    doc = info(get_config(args.config), args.points)
+    doc = info(get_config(args.config or "occ"), args.points)
     print(json.dumps(doc, indent=2) if args.json else format_info(doc))
     return 0
 
@@ -41,10 +56,26 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         repeats=args.repeats,
         runs=args.runs,
         log=(lambda s: print(s, file=sys.stderr)) if args.json else print,
+        render=_demo_render(args),
     )
     if args.json:
         print(json.dumps(doc, indent=2))
     return 0 if doc["parity"]["passed"] else 1
+
+
+def _demo_render(args: argparse.Namespace) -> str | None:
+    """The demo's picture: --render PATH, or pointocc-demo.png where matplotlib is installed."""
+    if args.no_render:
+        return None
+    if args.render:
+        return args.render
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        print("no picture of the prediction: pip install 'pointocc[plot]' to draw one",
+              file=sys.stderr)  # fmt: skip
+        return None
+    return "pointocc-demo.png"
 
 
 def _load_points(args: argparse.Namespace):
@@ -63,7 +94,7 @@ def _pipeline(args: argparse.Namespace):
 
     return Pipeline.from_dir(
         args.model, threads=getattr(args, "threads", None), provider=args.provider,
-        precision=args.precision,
+        precision=args.precision, drop_invalid=getattr(args, "drop_invalid", False),
     )  # fmt: skip
 
 
@@ -78,17 +109,22 @@ def _cmd_export(args: argparse.Namespace) -> int:
             "The graphs are real, their predictions are meaningless.",
             file=sys.stderr,
         )
+    from .progress import progress_log
+
     model, weights = build_model(config, args.checkpoint, args.seed)
-    manifest = export_model(
-        model,
-        args.out,
-        opset=args.opset,
-        chunk=args.chunk,
-        grid_chunk=args.grid_chunk,
-        static_head=args.static_head,
-        precision=args.precision,
-        weights=weights,
-    )
+    steps = (4 if config.task == "occ" else 3) + 1  # the graphs, then the parity check
+    with _progress(args, f"export {config.name}", steps) as bar:
+        manifest = export_model(
+            model,
+            args.out,
+            opset=args.opset,
+            chunk=args.chunk,
+            grid_chunk=args.grid_chunk,
+            static_head=args.static_head,
+            precision=args.precision,
+            weights=weights,
+            log=progress_log(bar, False, ("exporting", "parity")),
+        )
     print(f"wrote {args.out} (peak RSS {manifest['export_peak_rss_mb']:.0f} MB)")
     return 0
 
@@ -97,12 +133,21 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     from pointocc_runtime.io import save_labels
 
     out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; pass a file name (.bin, .npy or .npz)")
     if not out.parent.is_dir():
         raise FileNotFoundError(f"cannot write {out}: there is no folder {out.parent}")
     if out.suffix.lower() not in (".bin", ".npy", ".npz"):
         raise ValueError(f"--out {out.name}: use a .bin, .npy or .npz file name")
     if args.logits and out.suffix.lower() != ".npz":
         raise ValueError(f"--logits needs an .npz output, got {out.name}")
+    for option, suffix in (("render", ".png"), ("ply", ".ply")):
+        path = getattr(args, option)
+        if path and Path(path).suffix.lower() != suffix:
+            raise ValueError(f"--{option} {Path(path).name}: use a {suffix} file name")
+    if args.occ3d and not (args.sample_token and args.lidar_calib):
+        raise ValueError("--occ3d DIR needs --sample-token and --lidar-calib (the sample's "
+                         "LIDAR_TOP calibrated_sensor JSON)")  # fmt: skip
     pipeline = _pipeline(args)
     task = args.task or pipeline.config.task
     if task != pipeline.config.task:
@@ -121,22 +166,67 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         if args.logits:
             extra["coarse_logits"] = coarse
     save_labels(args.out, labels, **extra)
-    times = "  ".join(f"{k} {v:.0f} ms" for k, v in pipeline.timings.items())
-    print(f"{len(points):,} points -> {args.out} {list(labels.shape)} uint8   {times}")
+    timings = dict(pipeline.timings)
+    doc = {
+        "points": int(len(points)), "task": task, "out": str(out), "shape": list(labels.shape),
+        "timings_ms": timings, "runtime": pipeline.describe(), "dropped": pipeline.dropped,
+    }  # fmt: skip
+    doc.update(_infer_extras(args, pipeline.config, points, labels))
+    if args.json:
+        print(json.dumps(doc, indent=2))
+        return 0
+    times = "  ".join(f"{k} {v:.0f} ms" for k, v in timings.items())
+    dropped = f"  ({pipeline.dropped:,} invalid points dropped)" if pipeline.dropped else ""
+    print(f"{len(points):,} points -> {args.out} {list(labels.shape)} uint8   {times}{dropped}")
+    for key in ("ply", "occ3d", "render"):
+        if key in doc:
+            print(f"wrote {doc[key]['path'] if key != 'render' else doc[key]['png']}")
     return 0
+
+
+def _infer_extras(args: argparse.Namespace, config, points, labels) -> dict:
+    """The optional outputs of `infer`: a PLY, an Occ3D submission sample, a picture."""
+    doc = {}
+    if args.ply:
+        from pointocc_runtime.formats import occupied_voxels, save_ply
+
+        if config.task == "seg":
+            xyz, ids = points, labels
+        else:
+            xyz, ids = occupied_voxels(labels, config.occ_range)
+        comment = f"pointocc {__version__} {config.name} {Path(args.model).name}"
+        count = save_ply(args.ply, xyz, ids, config.class_colours, comment)
+        doc["ply"] = {"path": args.ply, "vertices": count}
+    if args.occ3d:
+        if config.task != "occ":
+            raise ValueError("--occ3d writes occupancy; this is a segmentation model")
+        from .submission import read_lidar_calib, write_occ3d_submission
+
+        calib = read_lidar_calib(args.lidar_calib)
+        path = write_occ3d_submission(args.occ3d, args.sample_token, labels, config, calib)
+        doc["occ3d"] = {"path": str(path)}
+    if args.render:
+        from .render import render
+
+        source = Path(args.points).name if args.points else "a generated sweep"
+        title = f"{config.name} ({Path(args.model).name}) on {source}"
+        doc["render"] = render(args.render, config, labels, None, points, title)
+    return doc
 
 
 def _cmd_parity(args: argparse.Namespace) -> int:
     from pointocc_export.parity import format_parity, parity
     from pointocc_export.weights import model_for_dir
 
+    from .progress import progress_log
+
     model = model_for_dir(args.model, args.checkpoint)
     points = _load_points(args)
-    log = (lambda s: print(s, file=sys.stderr)) if args.json else print
-    doc = parity(
-        model, args.model, points, repeats=args.repeats, log=log,
-        provider=args.provider, precision=args.precision,
-    )  # fmt: skip
+    with _progress(args, "parity", 4 + args.repeats) as bar:
+        doc = parity(
+            model, args.model, points, repeats=args.repeats, log=progress_log(bar, args.json),
+            provider=args.provider, precision=args.precision,
+        )  # fmt: skip
     print(json.dumps(doc, indent=2) if args.json else format_parity(doc))
     return 0 if doc["passed"] else 1
 
@@ -153,8 +243,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from pointocc_export.weights import model_for_dir
 
         model = model_for_dir(args.model, args.checkpoint)
-    log = (lambda s: print(s, file=sys.stderr)) if args.json else print
+    from .progress import progress_log
+
+    if args.plot and Path(args.plot).suffix.lower() != ".png":
+        raise ValueError(f"--plot {Path(args.plot).name}: use a .png file name")
     sizes = [int(n) for n in args.scaling.split(",")] if args.scaling else [None]
+    bar = _progress(args, "bench", args.runs * len(sizes))
+    log = progress_log(bar, args.json, ("run ",))
     docs = []
     for n in sizes:
         cloud = points if n is None else resample_points(points, n, seed=0)
@@ -167,6 +262,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         prepared = prepare_points(cloud, pipeline.config)
         macs = stage_macs(pipeline.config, pipeline.model.manifest["backbone_macs"], prepared)
         docs.append(with_throughput(doc, macs))
+    bar.clear()
     peak = None
     if args.peak:
         from pointocc_export.flops import matmul_peak
@@ -175,6 +271,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         peak = matmul_peak(threads=args.threads, placements=pipeline.placement.values())
         for doc in docs:
             with_throughput(doc, peak=peak)
+    if args.plot:
+        from .plot import plot_bench
+
+        plot_bench(docs[-1], args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
     if args.scaling:
         out = {"scaling": docs, "matmul_peak_gflop_per_s": peak}
         print(json.dumps(out, indent=2) if args.json else "\n\n".join(map(format_bench, docs)))
@@ -202,15 +303,109 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                          "--checkpoint is evaluated in PyTorch")  # fmt: skip
     else:
         model = load_checkpoint(args.checkpoint).eval()
+    from .progress import progress_log
+
     source = open_source(args.data, model.config, "val")
-    log = (lambda s: print(s, file=sys.stderr)) if args.json else print
-    result = evaluate(model, source, log=log)
+    on_frame = _frame_renderer(args.render_dir, model.config) if args.render_dir else None
+    with _progress(args, "eval", len(source)) as bar:
+        log = progress_log(bar, args.json, notes=False)
+        result = evaluate(model, source, log=log, on_frame=on_frame)
     if args.save:
         save_json(result, args.save)
     doc = eval_document(result, model.config.task)
     if args.model:
         doc["runtime"] = model.describe()
     print(json.dumps(doc, indent=2) if args.json else format_table(result))
+    return 0
+
+
+def _stream_sweeps(args: argparse.Namespace):
+    """The sweeps of --sequence: a folder, one scene of nuscenes:DATAROOT[:VERSION], or
+    generated:N (N generated sweeps at 20 Hz, each a key frame)."""
+    spec = args.sequence
+    if args.scene and not spec.startswith("nuscenes:"):
+        raise ValueError(f"--scene picks a scene of a nuscenes:DATAROOT sequence, not of {spec}")
+    if spec.startswith("nuscenes:"):
+        from .data.nuscenes import NuScenesSource
+
+        root, _, version = spec[len("nuscenes:") :].partition(":")
+        source = NuScenesSource(root, version or "v1.0-trainval", split=None)
+        return source.scene_sweeps(args.scene)
+    if spec.startswith("generated:"):
+        from pointocc_runtime.stream import generated_sequence
+
+        count = spec[len("generated:") :]
+        if not count.isdigit() or int(count) < 1:
+            raise ValueError(f"--sequence {spec}: expected generated:N with N >= 1 sweeps")
+        return generated_sequence(int(count))
+    from pointocc_runtime.stream import open_sequence
+
+    return open_sequence(spec)
+
+
+def _cmd_stream(args: argparse.Namespace) -> int:
+    from pointocc_runtime.io import save_labels
+    from pointocc_runtime.stream import format_report
+
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        if not out.parent.is_dir():
+            raise FileNotFoundError(f"cannot write into {out}: there is no folder {out.parent}")
+        out.mkdir(exist_ok=True)
+    pipeline = _pipeline(args)
+    seg = pipeline.config.task == "seg"
+
+    def write(frame) -> None:
+        if seg:  # the key sweep's points, the lidarseg submission format
+            save_labels(out / f"{frame.name}.bin", frame.labels[: frame.num_key_points])
+        else:
+            save_labels(out / f"{frame.name}.npy", frame.labels)
+
+    report = pipeline.stream(
+        _stream_sweeps(args), sweeps_per_frame=args.sweeps, max_gap_s=args.max_gap,
+        overlap=not args.sequential, warmup=args.warmup, on_frame=write if out else None,
+    )  # fmt: skip
+    if args.json:
+        doc = {"sequence": args.sequence, **report.as_dict(), "runtime": pipeline.describe()}
+        print(json.dumps(doc, indent=2))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def _frame_renderer(folder: str, config):
+    """on_frame for `eval --render-dir`: one picture per frame, prediction beside ground truth."""
+    from .render import render, require_matplotlib
+
+    require_matplotlib()  # fail before the first frame, not after it
+    out = Path(folder)
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"cannot write into {out}: there is no folder {out.parent}")
+    out.mkdir(exist_ok=True)
+
+    def draw(frame, pred) -> None:
+        gt = frame.occupancy if config.task == "occ" else frame.point_labels
+        title = f"{config.name} - {frame.name}"
+        render(out / f"{frame.name}.png", config, pred, gt, frame.points, title)
+
+    return draw
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from .render_cmd import run_render
+
+    doc = run_render(args)
+    text = f"wrote {doc['png']}: {', '.join(doc['panels'])}"
+    print(json.dumps(doc, indent=2) if args.json else text)
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from .plot import plot_run
+
+    doc = plot_run(args.run_dir, args.out)
+    text = f"wrote {doc['png']} ({doc['iterations']} iterations, {doc['epochs']} epochs)"
+    print(json.dumps(doc, indent=2) if args.json else text)
     return 0
 
 
@@ -242,11 +437,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pointocc", description="PointOcc: faithful PyTorch model, ONNX export and runtime."
     )
+    parser.add_argument("--version", action="version", version=f"pointocc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     names = ", ".join(PRESETS)
 
-    p = sub.add_parser("info", help="parameters, MACs and boundary shapes of a config")
-    p.add_argument("--config", default="occ", help=f"preset name ({names})")
+    p = sub.add_parser(
+        "info", help="parameters, MACs and boundary shapes of a config, or a model directory's card"
+    )
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--config", default=None, help=f"preset name ({names}; default occ)")
+    which.add_argument(
+        "--model", default=None, metavar="DIR",
+        help="print this model directory's card: config, weights, precision, checks, file hashes",
+    )  # fmt: skip
     p.add_argument(
         "--points",
         type=int,
@@ -266,7 +469,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="weights to load (default: fresh weights)")
     p.add_argument("--repeats", type=int, default=3, help="onnxruntime runs for determinism")
     p.add_argument("--runs", type=int, default=3, help="timed runs")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--threads", type=threads_arg, default=None, help="torch intra-op threads")
+    p.add_argument(
+        "--render", default=None, metavar="PNG",
+        help="draw the prediction beside the scene's ground truth here (default: "
+        "pointocc-demo.png when matplotlib is installed)",
+    )  # fmt: skip
+    p.add_argument("--no-render", action="store_true", help="draw no picture")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_demo)
 
@@ -298,8 +507,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help=".bin (lidarseg submission), .npy or .npz")
     p.add_argument("--logits", action="store_true", help="also store logits (.npz only)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument(
+        "--drop-invalid", action="store_true",
+        help="drop points beyond the physical bounds (|x|, |y|, |z| > 1 km, intensity outside "
+        "0..255, NaN / Inf) instead of refusing the sweep; they get label 0",
+    )  # fmt: skip
+    p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
+    p.add_argument(
+        "--render", default=None, metavar="PNG", help="also draw the prediction (needs matplotlib)"
+    )
+    p.add_argument(
+        "--ply", default=None, metavar="FILE",
+        help="also write a PLY coloured by class: the points (seg) or occupied voxel centres (occ)",
+    )  # fmt: skip
+    p.add_argument(
+        "--occ3d", default=None, metavar="DIR",
+        help="also write the Occ3D-nuScenes submission sample DIR/<sample token>.npz (occ)",
+    )  # fmt: skip
+    p.add_argument("--sample-token", default=None, help="the nuScenes sample token for --occ3d")
+    p.add_argument(
+        "--lidar-calib", default=None, metavar="JSON",
+        help="the sample's LIDAR_TOP calibrated_sensor record (or a file holding it under "
+        "lidar_calibrated_sensor) for --occ3d",
+    )  # fmt: skip
     _add_provider(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_infer)
 
     p = sub.add_parser("parity", help="PyTorch vs the ONNX pipeline, per graph and end to end")
@@ -308,16 +540,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="weights the directory was exported from")
     p.add_argument("--repeats", type=int, default=5, help="onnxruntime runs for determinism")
     _add_provider(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_parity)
 
     p = sub.add_parser("bench", help="per-stage latency of the ONNX pipeline")
     p.add_argument("--model", required=True, help="model directory")
     _add_points(p)
-    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--runs", type=int, default=5, help="timed frames after one warm-up (default 5)")
     p.add_argument("--torch", action="store_true", help="time PyTorch eager alternately")
     p.add_argument("--checkpoint", default=None, help="weights for --torch")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
     p.add_argument(
         "--peak", action="store_true",
         help="also measure a 4096^3 matrix multiply (onnxruntime / torch fp32, torch bf16)",
@@ -326,8 +558,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--scaling", default=None, metavar="N,N,...",
         help="repeat at these point counts (the cloud subsampled or jittered-duplicated)",
     )  # fmt: skip
+    p.add_argument(
+        "--plot", default=None, metavar="PNG",
+        help="draw the per-stage medians beside PyTorch's frame (with --torch) into this PNG",
+    )  # fmt: skip
     _add_provider(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_bench)
 
     sources = (
@@ -344,13 +580,13 @@ def build_parser() -> argparse.ArgumentParser:
     length.add_argument("--iters", type=int, help="optimizer steps")
     length.add_argument("--epochs", type=int, help="passes over the source")
     p.add_argument("--batch", type=int, default=1, help="frames per step per process")
-    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
     p.add_argument("--warmup", type=int, default=500, help="linear warm-up iterations")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of weights, data order, augmentation")
     p.add_argument("--imagenet", default=None, help="local ImageNet Swin-T weights file")
     p.add_argument("--resume", default=None, help="checkpoint to continue from (e.g. OUT/last.pt)")
     p.add_argument("--checkpoint-every", type=int, default=0, help="iterations (0: per epoch)")
-    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--log-every", type=int, default=10, help="print a loss line every N iterations")
     p.add_argument("--no-augment", action="store_true", help="no segmentation augmentation")
     p.add_argument(
         "--amp", choices=["auto", "on", "off"], default="auto",
@@ -364,24 +600,143 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--model", help="an exported model directory (its ONNX pipeline)")
     p.add_argument("--data", required=True, help=f"evaluation source: {sources}")
     p.add_argument("--save", default=None, help="write the full result as JSON here")
+    p.add_argument(
+        "--render-dir", default=None, metavar="DIR",
+        help="draw one picture per frame here: prediction, ground truth, errors",
+    )  # fmt: skip
     _add_provider(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("render", help="draw a prediction (and its ground truth) into a PNG")
+    p.add_argument("--out", required=True, metavar="PNG", help="the picture to write")
+    p.add_argument("--pred", default=None, metavar="FILE",
+                   help="a saved prediction (infer --out: .npy, .npz, .bin)")  # fmt: skip
+    p.add_argument("--model", default=None, metavar="DIR", help="run this model directory instead")
+    _add_points(p)
+    p.add_argument(
+        "--data", default=None, metavar="SPEC",
+        help=f"take the points and ground truth of a frame of this source: {sources}",
+    )  # fmt: skip
+    p.add_argument("--frame", type=int, default=0, help="which frame of --data (default 0)")
+    p.add_argument(
+        "--labels", default=None, metavar="FILE",
+        help="ground truth: .bin point labels, .npy grid or OpenOccupancy [M, 4] rows, .npz",
+    )  # fmt: skip
+    p.add_argument(
+        "--config", default=None,
+        help=f"class set and grid ({names}; default: the model's, or by shape)",
+    )  # fmt: skip
+    p.add_argument("--title", default=None, help="the picture's title")
+    p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
+    _add_provider(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("plot", help="draw a training run's curves (loss, lr, mIoU, per-class IoU)")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="the --out folder of `pointocc train`")
+    p.add_argument("--out", default=None, metavar="PNG", help="default RUN_DIR/curves.png")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.set_defaults(func=_cmd_plot)
+
+    p = sub.add_parser(
+        "stream", help="run a model directory over a sequence of sweeps: throughput, latencies"
+    )
+    p.add_argument("--model", required=True, help="model directory")
+    p.add_argument(
+        "--sequence", required=True, metavar="SPEC",
+        help="a folder (poses.json + sweeps/, or frameNN_points.bin + frameNN_meta.json), "
+        "nuscenes:DATAROOT[:VERSION] (one scene's LIDAR_TOP sweeps), or generated:N",
+    )  # fmt: skip
+    p.add_argument("--scene", default=None, help="scene name of a nuscenes: sequence")
+    p.add_argument(
+        "--sweeps", type=int, default=None,
+        help="earlier sweeps merged per key frame (default as in training: 10 occ, 0 seg)",
+    )  # fmt: skip
+    p.add_argument(
+        "--max-gap", type=float, default=0.5, metavar="S",
+        help="sweeps further apart restart the buffer (no merge across the gap; default 0.5 s)",
+    )  # fmt: skip
+    p.add_argument("--sequential", action="store_true", help="no overlap of consecutive frames")
+    p.add_argument("--warmup", type=int, default=1, help="first frames left out of the figures")
+    p.add_argument("--out", default=None, help="folder for per-frame labels (NAME.bin / .npy)")
+    p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
+    _add_provider(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.set_defaults(func=_cmd_stream)
     return parser
+
+
+#: The extra that provides each optional module a command may import.
+EXTRAS = {
+    "torch": "torch",
+    "onnx": "export",
+    "onnxscript": "export",
+    "matplotlib": "plot",
+    "onnxruntime_ep_openvino": "openvino",
+}
+
+
+#: Commands whose torch is the exporter's (torch + onnx + onnxscript).
+EXPORTING = ("export", "parity", "demo", "bench")
+
+
+def missing_extra(err: ModuleNotFoundError, command: str) -> str | None:
+    """The install line for a missing optional module, or None if it is not one of ours."""
+    top = (err.name or "").split(".")[0]
+    extra = EXTRAS.get(top)
+    if extra is None:
+        return None
+    if extra == "torch" and command in EXPORTING:
+        extra = "export"
+    return (
+        f"`pointocc {command}` needs {top}, which is not installed: "
+        f"pip install 'pointocc[{extra}]' (the base install runs infer, bench, stream and "
+        "info --model)"
+    )
+
+
+def threads_arg(text: str) -> int:
+    """--threads: a whole number from 1 to the cores this process may use."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number of threads, got {text!r}"
+        ) from None
+    if not 1 <= value <= (cores or 1):
+        raise argparse.ArgumentTypeError(
+            f"expected 1 to {cores} (the cores this process may use), got {value}"
+        )
+    return value
+
+
+def _fail(command: str, err: BaseException) -> int:
+    first, *rest = str(err).splitlines() or [type(err).__name__]
+    print(f"pointocc {command}: error: {first}", file=sys.stderr)
+    for line in rest:
+        print(f"  {line.strip()}", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, PointsError, FileNotFoundError, ValueError, RuntimeError) as err:
+    except ModuleNotFoundError as err:
+        hint = missing_extra(err, args.command)
+        if hint is None or os.environ.get("POINTOCC_DEBUG"):
+            raise
+        return _fail(args.command, RuntimeError(hint))
+    except (ConfigError, PointsError, OSError, ValueError, RuntimeError) as err:
         if os.environ.get("POINTOCC_DEBUG"):
             raise
-        first, *rest = str(err).splitlines() or [type(err).__name__]
-        print(f"pointocc {args.command}: error: {first}", file=sys.stderr)
-        for line in rest:
-            print(f"  {line.strip()}", file=sys.stderr)
-        return 2
+        return _fail(args.command, err)
+    except Exception as err:  # onnxruntime's own exception types derive from Exception only
+        if not type(err).__module__.startswith("onnxruntime") or os.environ.get("POINTOCC_DEBUG"):
+            raise
+        return _fail(args.command, RuntimeError(f"onnxruntime: {err}"))
     except KeyboardInterrupt:
         print(f"pointocc {args.command}: interrupted", file=sys.stderr)
         return 130

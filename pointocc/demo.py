@@ -13,20 +13,37 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.synthetic import toy_sweep
 
 from .data.synthetic import make_scene
 
+#: The paper-size models' speed-ups over PyTorch eager on the reference machine of
+#: docs/performance.md ("Speed"):
+#: (exact cpu fp32, fast openvino bf16), on the real 10-sweep cloud (occ) / key frame (seg).
+PAPER_SPEEDUPS = {"occ": (1.91, 3.51), "seg": (1.30, 5.15)}
 
-def demo_points(seed: int, num_points: int | None) -> np.ndarray:
-    """A procedural street seen by the simulated 32-beam LiDAR (about 31k points), or a toy
-    sweep of exactly `num_points` points when a count is asked for."""
+
+def demo_scene(config: PointOccConfig, seed: int, num_points: int | None):
+    """(points, ground truth or None): a procedural street seen by the simulated 32-beam LiDAR
+    (about 31k points) with its labels on the config's grid or points, or a toy sweep of exactly
+    `num_points` points (no labels) when a count is asked for."""
     if num_points:
-        return toy_sweep(num_points, seed=seed)
-    return make_scene(seed, occ_size=(8, 8, 8)).points  # the occupancy ground truth is not used
+        return toy_sweep(num_points, seed=seed), None
+    scene = make_scene(seed, occ_size=config.occ_size, occ_range=config.occ_range)
+    return scene.points, scene.occupancy if config.task == "occ" else scene.labels
+
+
+def speedup_note(config: PointOccConfig, doc: dict[str, Any]) -> str:
+    """Which model the measured speed-up is for, beside the paper-size figures."""
+    exact, fast = PAPER_SPEEDUPS[config.task]
+    paper = "occ" if config.task == "occ" else "seg"
+    return (
+        f"speed-up vs torch {doc['speedup_vs_torch']:.2f}x is for {config.name} on "
+        f"{doc['points']:,} points; the paper-size `{paper}` model reaches {exact:.2f}x exact "
+        f"(cpu fp32) and {fast:.2f}x with --provider openvino --precision bf16 on the 2-core "
+        'Intel CPU of docs/performance.md ("Speed")'
+    )
 
 
 def run_demo(
@@ -38,8 +55,11 @@ def run_demo(
     repeats: int = 3,
     runs: int = 3,
     log: Callable[[str], None] = print,
+    render: str | None = None,
 ) -> dict[str, Any]:
-    """Export, run, compare and time; returns {"config", "model_dir", "parity", "bench"}."""
+    """Export, run, compare and time, and draw the prediction beside the scene's ground truth
+    into the PNG `render` (None: no picture); returns {"config", "model_dir", "parity",
+    "bench", "speedup_note", "render"}."""
     from pointocc_export.exporter import export_model
     from pointocc_export.parity import format_parity, parity
     from pointocc_export.timing import torch_frame_timer
@@ -59,7 +79,7 @@ def run_demo(
     try:
         log(f"== export {config.name} -> {model_dir}")
         export_model(model, model_dir, weights=weights, log=log)
-        points = demo_points(seed, num_points)
+        points, truth = demo_scene(config, seed, num_points)
         log(f"\n== parity on a generated {len(points):,}-point street scene")
         parity_doc = parity(model, model_dir, points, repeats=repeats, log=log)
         log(format_parity(parity_doc))
@@ -67,6 +87,19 @@ def run_demo(
         pipeline = Pipeline.from_dir(model_dir)
         bench_doc = bench(pipeline, points, runs, torch_frame_timer(model, points), log=log)
         log(format_bench(bench_doc))
+        note = speedup_note(config, bench_doc)
+        log(note)
+        picture = None
+        if render:
+            from .render import render as draw
+
+            labels = (
+                pipeline.segment(points) if config.task == "seg" else pipeline.occupancy(points)
+            )
+            weights = "fresh random weights" if not checkpoint else Path(checkpoint).name
+            title = f"{config.name} ({weights}) on a generated street scene"
+            picture = draw(render, config, labels, truth, points, title)
+            log(f"\n== picture: {render}")
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -75,4 +108,6 @@ def run_demo(
         "model_dir": str(model_dir) if out else None,
         "parity": parity_doc,
         "bench": bench_doc,
+        "speedup_note": note,
+        "render": picture,
     }

@@ -41,10 +41,13 @@ def pipeline_predict(pipeline: Pipeline, points: np.ndarray) -> np.ndarray:
 
 
 def evaluate(
-    model: PointOcc | Pipeline, source: Sequence, log: Callable[[str], None] = lambda s: None
+    model: PointOcc | Pipeline,
+    source: Sequence,
+    log: Callable[[str], None] = lambda s: None,
+    on_frame: Callable[[Any, np.ndarray], None] | None = None,
 ) -> dict[str, Any]:
     """Metrics of the model (PyTorch, or an exported ONNX pipeline) on every frame of a source
-    (see `pointocc.metrics`)."""
+    (see `pointocc.metrics`); `on_frame(frame, labels)` sees each frame and its prediction."""
     config = model.config
     onnx = isinstance(model, Pipeline)
     was_training = False if onnx else model.training
@@ -62,6 +65,8 @@ def evaluate(
             if frame.occupancy is None:
                 raise ValueError(f"frame {frame.name} has no occupancy labels to evaluate against")
             cm.update(pred, frame.occupancy, mask=frame.occupancy != 255)
+        if on_frame is not None:
+            on_frame(frame, pred)
         log(f"  eval {i + 1}/{len(source)}")
     if not onnx:
         model.train(was_training)

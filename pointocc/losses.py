@@ -1,4 +1,5 @@
-"""Training losses of the original recipe (SPEC 8): occupancy and LiDAR segmentation.
+"""Training losses of the original recipe (docs/model.md, "Training recipe"): occupancy and
+LiDAR segmentation.
 
 Occupancy (OpenOccupancy): the head is trained at the coarse 256 x 256 x 20 grid against the fine
 512 x 512 x 40 labels reduced per 2 x 2 x 2 block (`reduce_labels_2x2x2`), with
@@ -40,7 +41,7 @@ class LabelError(ValueError):
 
 
 def reduce_labels_2x2x2(labels: Tensor) -> Tensor:
-    """Fine occupancy labels -> labels of the grid coarsened by 2 along every axis (SPEC 8).
+    """Fine occupancy labels -> labels of the grid coarsened by 2 along every axis.
 
     Per 2 x 2 x 2 block of 8 voxels:
 
@@ -56,7 +57,7 @@ def reduce_labels_2x2x2(labels: Tensor) -> Tensor:
     negative ids, took ``torch.mode`` over the 8 values (the smallest most frequent one) and
     mapped a negative mode to 255. The one block where the two differ is 8 distinct non-empty
     values (no empty voxel to produce a negative id): the original keeps the smallest of them,
-    SPEC 8 (followed here) says 255.
+    this project gives 255, the rule above (a decision).
 
     Args:
         labels: integer (X, Y, Z) or (B, X, Y, Z) fine labels with values in 0..255 (0 empty,
@@ -373,7 +374,7 @@ def _cross_entropy(logits: Tensor, target: Tensor) -> Tensor:
 
 
 def occupancy_loss_terms(logits: Tensor, labels: Tensor) -> dict[str, Tensor]:
-    """The four occupancy losses (SPEC 8), each a float32 scalar: ce, lovasz, sem_scal, geo_scal.
+    """The four occupancy losses, each a float32 scalar: ce, lovasz, sem_scal, geo_scal.
 
     Args:
         logits: (B, C, X, Y, Z) logits at the coarse grid (float16 / bfloat16 are promoted).
@@ -397,7 +398,7 @@ def occupancy_loss_terms(logits: Tensor, labels: Tensor) -> dict[str, Tensor]:
 
 
 def occupancy_loss(logits: Tensor, labels: Tensor) -> Tensor:
-    """CE(ignore 255) + Lovasz-softmax + sem_scal + geo_scal, weights 1, float32 (SPEC 8).
+    """CE(ignore 255) + Lovasz-softmax + sem_scal + geo_scal, weights 1, float32.
 
     Args:
         logits: (B, C, X, Y, Z) coarse logits.
@@ -415,7 +416,7 @@ def segmentation_loss_terms(
     voxel_logits: Tensor | None = None,
     voxel_labels: Tensor | None = None,
 ) -> dict[str, Tensor]:
-    """The two segmentation losses (SPEC 8), each a float32 scalar: lovasz and ce.
+    """The two segmentation losses, each a float32 scalar: lovasz and ce.
 
     Args:
         point_logits: (N, C) or (B, C, N) logits at the points.

@@ -1,4 +1,4 @@
-"""Benchmark metrics (SPEC 10) from one accumulated confusion matrix, in numpy only.
+"""Benchmark metrics from one accumulated confusion matrix, in numpy only.
 
 Every benchmark here is a confusion matrix summed over the whole evaluation set (never a mean of
 per-frame scores), IoU_c = TP / (TP + FP + FN) per class, and a mean over a fixed class range:
@@ -12,7 +12,7 @@ Occ3D-nuScenes     18 x 18    voxels inside mask_camera        0..16 (17 = free 
 SemanticKITTI SSC  20 x 20    voxels with GT != 255, valid     1..19, + completion IoU (!= 0)
 =================  =========  ===============================  ===============================
 
-Absent classes (a decision, SPEC 10). A class with no ground-truth element in the evaluated set
+Absent classes (a decision). A class with no ground-truth element in the evaluated set
 is *absent*: NaN in `ConfusionMatrix.iou`, None in the result dicts and their JSON, left out of
 the mean, and listed under "absent". The original PointOcc code scored such a class IoU 1,
 which inflates the mean on any subset. This holds whether or not the class was predicted: a

@@ -1,10 +1,10 @@
 """`pointocc train`: the paper's recipe, on one process or many (torchrun).
 
-Recipe (SPEC 8): AdamW (lr 2e-4, weight decay 0.01 on all parameters), linear warm-up from 1e-5
-over 500 iterations, cosine decay to 1e-6, gradient-norm clipping at 35, mixed precision where the
-device supports it. Occupancy: CE + Lovasz + sem_scal + geo_scal on the coarse grid against 2x2x2-
-reduced labels. Segmentation: Lovasz on point logits + CE on occupied-voxel logits, with the
-paper's augmentation.
+Recipe (docs/model.md, "Training recipe"): AdamW (lr 2e-4, weight decay 0.01 on all parameters),
+linear warm-up from 1e-5 over 500 iterations, cosine decay to 1e-6, gradient-norm clipping at 35,
+mixed precision where the device supports it. Occupancy: CE + Lovasz + sem_scal + geo_scal on the
+coarse grid against 2x2x2-reduced labels. Segmentation: Lovasz on point logits + CE on
+occupied-voxel logits, with the paper's augmentation.
 
 Batches: every frame runs through the model on its own (the batch-statistics BatchNorms of the
 original normalise over one sweep, so stacking frames would change the model); a batch of B frames
@@ -48,6 +48,7 @@ from .losses import (
 )
 from .metrics import format_table, save_json
 from .model import PointOcc, load_imagenet_swin, projector_inputs, save_checkpoint
+from .model.pointocc import read_payload
 
 
 @dataclass(frozen=True)
@@ -211,7 +212,9 @@ class Trainer:
         )
 
     def resume(self, path: str | Path) -> None:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = read_payload(path)
+        if "optimizer" not in payload or "config" not in payload:
+            raise ValueError(f"{path} is not a training checkpoint of pointocc; --resume needs one")
         if PointOccConfig.from_json(payload["config"]) != self.config:
             raise ValueError(f"{path} was trained with another config; resume needs the same one")
         self.model.load_state_dict(payload["state_dict"])

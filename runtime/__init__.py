@@ -16,17 +16,25 @@ from .io import read_points, save_labels
 from .model_dir import ModelDirError, read_model_dir
 from .pipeline import Pipeline
 from .preprocess import (
+    DEFAULT_BOUNDS,
     PlaneSlots,
+    PointBounds,
     PointsError,
     PreparedPoints,
     check_points,
+    drop_invalid,
     drop_non_finite,
     occupancy_queries,
     prepare_points,
 )
+from .stream import StreamReport, generated_sequence, open_sequence
+from .sweeps import StampedSweep, SweepBuffer, SweepError, merge_sweeps
 from .synthetic import toy_sweep
 
 __all__ = [
+    "DEFAULT_BOUNDS",
+    "PointBounds",
+    "drop_invalid",
     "NUSCENES16_CLASSES",
     "PLANES",
     "PRESETS",
@@ -37,10 +45,17 @@ __all__ = [
     "PointOccConfig",
     "PointsError",
     "PreparedPoints",
+    "StampedSweep",
+    "StreamReport",
+    "SweepBuffer",
+    "SweepError",
     "check_points",
     "drop_non_finite",
+    "generated_sequence",
     "get_config",
+    "merge_sweeps",
     "occupancy_queries",
+    "open_sequence",
     "prepare_points",
     "read_model_dir",
     "read_points",

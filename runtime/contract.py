@@ -4,8 +4,9 @@ from it, checks what it wrote against it, records it in the manifest; the runtim
 sessions it opens against it, and the tests use it too.
 
 Graphs (R_p = rows of plane p after the neck, U/2 * V/2; H = the head's hidden width):
-    projector  features [N, 10] f32; per plane {p}_level1..{p}_level8 [T_pl, 4] i64 (the pooling
-               tree), {p}_rows [M_p, K] i64, {p}_cells [M_p] i64
+    projector  features [N, 10] f32; per plane {p}_level1..{p}_level7 [T_pl, 4] i64 and
+               {p}_level8 [T_p8, A_p] i64 (the pooling tree; A_p = 4 unless a slot holds more
+               than 4^8 points), {p}_rows [M_p, K] i64, {p}_cells [M_p] i64
                -> hw [1, C, rho, phi], wd [1, C, phi, z], dh [1, C, z, rho]      (N, T, M dynamic)
     backbone   hw, wd, dh -> tpv_hw [R_hw, H], tpv_wd [R_wd, H], tpv_dh [R_dh, H], and for
                occupancy models grid_table [phi + rho, Z * H]                     (static)
@@ -96,7 +97,10 @@ def graph_names(config: PointOccConfig) -> tuple[str, ...]:
 
 
 def contracts(
-    config: PointOccConfig, static_chunk: int | None = None, static_grid_chunk: int | None = None
+    config: PointOccConfig,
+    static_chunk: int | None = None,
+    static_grid_chunk: int | None = None,
+    wide_last: bool = True,
 ) -> dict[str, GraphContract]:
     """The graph contracts of a config.
 
@@ -105,15 +109,20 @@ def contracts(
         static_chunk: if given, the head takes exactly this many queries per call (the static
             variant; the runtime pads the last chunk); else Q is dynamic.
         static_grid_chunk: the same for the grid head's columns.
+        wide_last: the projector's last pooling level has a dynamic width (today's exports);
+            False gives the fixed width ARITY of earlier exports of format 3, which pool at
+            most ARITY ** POOL_DEPTH points per slot.
     """
     c, hidden, k = config.point_channels, config.head_hidden, config.groups
     plane = {p: config.plane_shape(p) for p in PLANES}
     proj_in = [TensorSpec("features", "float32", ("N", 10))]
     for p in PLANES:
         proj_in += [
-            TensorSpec(f"{p}_level{i}", "int64", (f"T_{p}{i}", ARITY))
-            for i in range(1, POOL_DEPTH + 1)
+            TensorSpec(f"{p}_level{i}", "int64", (f"T_{p}{i}", ARITY)) for i in range(1, POOL_DEPTH)
         ]
+        # the last level is as wide as its fullest slot needs (`pooling.pool_tree`)
+        last = f"A_{p}" if wide_last else ARITY
+        proj_in.append(TensorSpec(f"{p}_level{POOL_DEPTH}", "int64", (f"T_{p}{POOL_DEPTH}", last)))
         proj_in += [
             TensorSpec(f"{p}_rows", "int64", (f"M_{p}", k)),
             TensorSpec(f"{p}_cells", "int64", (f"M_{p}",)),

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ConfigError, PointOccConfig
-from .contract import GraphContract, TensorSpec, graph_names
+from .contract import FILES, GraphContract, TensorSpec, contracts, graph_names
 
 MANIFEST = "manifest.json"
 FORMAT = "pointocc-model"
@@ -71,12 +71,90 @@ class ModelDir:
         return self.path / self.contracts[name].file
 
 
-def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
+#: Top-level manifest fields the runtime reads, with their JSON types.
+REQUIRED = {
+    "format": str,
+    "format_version": int,
+    "config": dict,
+    "graphs": dict,
+    "query_chunk": int,
+    "grid_chunk": int,
+    "opset": int,
+}
+#: Fields of each graph's entry.
+GRAPH_FIELDS = {"file": str, "sha256": str, "inputs": list, "outputs": list}
+TENSOR_FIELDS = {"name": str, "dtype": str, "shape": list}
+
+
+def _type_name(value: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", int: "an integer"}.get(
+        type(value), f"a {type(value).__name__}"
+    )
+
+
+def _field_problems(where: str, entry: Any, fields: dict[str, type]) -> list[str]:
+    if not isinstance(entry, dict):
+        return [f"{where} is {_type_name(entry)}, expected an object"]
+    problems = []
+    for key, kind in fields.items():
+        if key not in entry:
+            problems.append(f"{where} has no {key!r}")
+        elif not isinstance(entry[key], kind) or isinstance(entry[key], bool):
+            problems.append(
+                f"{where}[{key!r}] is {_type_name(entry[key])}, expected {_type_name(kind())}"
+            )
+    return problems
+
+
+def manifest_problems(manifest: Any, graphs: tuple[str, ...] | None = None) -> list[str]:
+    """Every way `manifest` departs from the layout this runtime reads (empty if none).
+
+    Args:
+        manifest: the parsed manifest.json.
+        graphs: the graphs the config needs (checked when given).
+    """
+    problems = _field_problems("the manifest", manifest, REQUIRED)
+    if problems and not isinstance(manifest, dict):
+        return problems
+    for key in ("query_chunk", "grid_chunk"):
+        value = manifest.get(key)
+        if isinstance(value, int) and value < 1:
+            problems.append(f"the manifest's {key!r} is {value}, expected a positive integer")
+    entries = manifest.get("graphs")
+    if isinstance(entries, dict) and graphs is not None:
+        for name in graphs:
+            if name not in entries:
+                problems.append(f"the manifest's 'graphs' has no {name!r} entry")
+                continue
+            where = f"graphs[{name!r}]"
+            found = _field_problems(where, entries[name], GRAPH_FIELDS)
+            problems += found
+            if found:
+                continue
+            for side in ("inputs", "outputs"):
+                for i, spec in enumerate(entries[name][side]):
+                    problems += _field_problems(f"{where}[{side!r}][{i}]", spec, TENSOR_FIELDS)
+    return problems
+
+
+def check_manifest(manifest: Any, manifest_path: Path, graphs: tuple[str, ...] | None) -> None:
+    problems = manifest_problems(manifest, graphs)
+    if problems:
+        listed = "\n".join(f"  - {p}" for p in problems)
+        raise ModelDirError(
+            f"{manifest_path} is not a valid pointocc manifest ({len(problems)} "
+            f"problem{'s' if len(problems) > 1 else ''}); re-export the model:\n{listed}"
+        )
+
+
+def read_model_dir(path: str | Path, verify: bool = True, unfinished: bool = False) -> ModelDir:
     """Read and check a model directory.
 
     Args:
         path: the directory written by `pointocc export`.
         verify: check every graph file against its sha256 in the manifest.
+        unfinished: accept an export's temporary folder (`.NAME.partial-*`; for the exporter's
+            own check before it renames the folder into place).
 
     Raises:
         ModelDirError: missing files, unknown format or version, or a hash mismatch.
@@ -85,12 +163,19 @@ def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
     manifest_path = path / MANIFEST
     if not path.is_dir():
         raise ModelDirError(f"{path} is not a directory; pass the folder `pointocc export` wrote")
+    if not unfinished and path.name.startswith(".") and ".partial-" in path.name:
+        raise ModelDirError(
+            f"{path} is the temporary folder of an export that did not finish; export again "
+            "(that removes it) and use the directory it names"
+        )
     if not manifest_path.is_file():
         raise ModelDirError(f"{path} has no {MANIFEST}; it is not a pointocc model directory")
     try:
         manifest = json.loads(manifest_path.read_text())
     except json.JSONDecodeError as err:
         raise ModelDirError(f"{manifest_path} is not valid JSON ({err}); re-export") from None
+    if not isinstance(manifest, dict):
+        check_manifest(manifest, manifest_path, None)
     if manifest.get("format") != FORMAT:
         raise ModelDirError(f"{manifest_path} is not a {FORMAT} manifest")
     version = manifest.get("format_version")
@@ -106,10 +191,12 @@ def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
             f"{FORMAT_VERSION} (exported by pointocc {manifest.get('toolkit_version', '?')}); "
             "re-export it with this version of pointocc or install the matching runtime"
         )
+    check_manifest(manifest, manifest_path, None)
     try:
         config = PointOccConfig.from_dict(manifest["config"])
     except ConfigError as err:
         raise ModelDirError(f"{manifest_path}: {err}") from None
+    check_manifest(manifest, manifest_path, graph_names(config))
     contracts = {}
     for name in graph_names(config):
         entry = manifest["graphs"][name]
@@ -118,6 +205,11 @@ def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
             tuple(TensorSpec.from_dict(s) for s in entry["inputs"]),
             tuple(TensorSpec.from_dict(s) for s in entry["outputs"]),
         )
+        if entry["file"] != FILES[name]:
+            raise ModelDirError(
+                f"{manifest_path}: graphs[{name!r}] names the file {entry['file']!r}, expected "
+                f"{FILES[name]!r}; re-export"
+            )
         file = path / entry["file"]
         if not file.is_file():
             raise ModelDirError(f"{file} is missing from the model directory; re-export")
@@ -126,4 +218,35 @@ def read_model_dir(path: str | Path, verify: bool = True) -> ModelDir:
                 f"{file.name} does not match its sha256 in {MANIFEST}: the file was changed or "
                 "damaged after export; re-export or restore it"
             )
+    check_contracts(contracts, config, manifest, manifest_path)
     return ModelDir(path, manifest, config, contracts)
+
+
+def check_contracts(
+    found: dict[str, GraphContract],
+    config: PointOccConfig,
+    manifest: dict[str, Any],
+    manifest_path: Path,
+) -> None:
+    """The manifest's contracts must be the ones this runtime derives from its config (a graph
+    of another model copied in, with its hash, is caught here or when its session opens)."""
+    head_q = found["head"].inputs[-1].shape[0]
+    static = isinstance(head_q, int)
+    variants = [
+        contracts(
+            config,
+            static_chunk=manifest["query_chunk"] if static else None,
+            static_grid_chunk=manifest["grid_chunk"] if static else None,
+            wide_last=wide,
+        )
+        for wide in (True, False)  # earlier exports: a fixed-width last pooling level
+    ]
+    for name, contract in found.items():
+        expected = variants[0]
+        if all(contract != v[name] for v in variants):
+            want = ", ".join(f"{s.name} {list(s.shape)}" for s in expected[name].inputs)
+            got = ", ".join(f"{s.name} {list(s.shape)}" for s in contract.inputs)
+            raise ModelDirError(
+                f"{manifest_path}: graphs[{name!r}] declares a contract that is not the "
+                f"{config.name} config's (inputs {got}; expected {want}); re-export the model"
+            )

@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from .config import PLANES, PointOccConfig
+from .contract import GraphContract
 from .model_dir import ModelDir, read_model_dir
-from .preprocess import PreparedPoints, prepare_points
+from .pooling import FIXED_TREE_POINTS
+from .preprocess import DEFAULT_BOUNDS, PointBounds, PreparedPoints, drop_invalid, prepare_points
 from .providers import resolve_placement, versions
 from .sampling import GridTables, grid_tables, point_tables
 from .session import GraphSession
@@ -34,21 +36,57 @@ def check_threads(threads) -> int | None:
     return threads
 
 
+class NonFiniteLogitsError(RuntimeError):
+    """The graphs produced NaN or Inf logits: no label is derived from them."""
+
+
+def check_finite(logits: np.ndarray, what: str, axis: int = -1) -> None:
+    """Raise NonFiniteLogitsError if any logit is NaN or Inf (an argmax would silently turn
+    them into class labels); `axis` is the class axis."""
+    finite = np.isfinite(logits)
+    if not finite.all():
+        bad = int((~finite).any(axis=axis).sum())
+        raise NonFiniteLogitsError(
+            f"{bad:,} {what} got NaN or Inf logits, so no labels were written; the input is "
+            "outside what the model can represent (check the points' bounds) or the model "
+            "directory is damaged (re-export it)"
+        )
+
+
 def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
     """(Q, classes) logits -> uint8 labels. Segmentation never predicts class 0 (noise), as the
-    nuScenes-lidarseg benchmark requires labels 1..16; occupancy keeps 0 = empty."""
+    nuScenes-lidarseg benchmark requires labels 1..16; occupancy keeps 0 = empty.
+
+    Raises:
+        NonFiniteLogitsError: a logit is NaN or Inf.
+    """
+    check_finite(logits, "points" if task == "seg" else "voxels")
     if task == "seg":
         return (logits[:, 1:].argmax(axis=1) + 1).astype(np.uint8)
     return logits.argmax(axis=1).astype(np.uint8)
 
 
-def projector_feed(prepared: PreparedPoints) -> dict[str, np.ndarray]:
-    """The projector graph's inputs, in contract order."""
+def projector_feed(
+    prepared: PreparedPoints, contract: GraphContract | None = None
+) -> dict[str, np.ndarray]:
+    """The projector graph's inputs, in contract order; `contract` (the model's) is checked for
+    a fixed-width last pooling level that a slot of this sweep overflows."""
     feed = {"features": prepared.features}
+    fixed = {s.name: s.shape[1] for s in contract.inputs if isinstance(s.shape[-1], int)} if (
+        contract is not None
+    ) else {}  # fmt: skip
     for p in PLANES:
         slots = prepared.slots[p]
         for i, level in enumerate(slots.tree.levels, start=1):
-            feed[f"{p}_level{i}"] = level
+            name = f"{p}_level{i}"
+            if name in fixed and level.shape[1] != fixed[name]:
+                raise ValueError(
+                    f"a {p} pooling slot of this sweep holds more than "
+                    f"{FIXED_TREE_POINTS:,} points, the most this model directory's projector "
+                    "takes (an earlier export); re-export it with this version of pointocc, "
+                    "whose projector takes any number"
+                )
+            feed[name] = level
         feed[f"{p}_rows"] = slots.tree.rows
         feed[f"{p}_cells"] = slots.cells
     return feed
@@ -71,6 +109,8 @@ class Pipeline:
         threads: int | None = None,
         provider: str | dict[str, str] | None = None,
         precision: str | None = None,
+        bounds: PointBounds | None = DEFAULT_BOUNDS,
+        drop_invalid: bool = False,
     ):
         """Args:
         model: a read model directory.
@@ -80,6 +120,10 @@ class Pipeline:
             "*=openvino", or {graph: provider}.
         precision: "fp32" (default, exact), or "bf16" / "fp16" on the graphs whose provider runs
             it. The model directory's own precision (`pointocc export --precision`) is separate.
+        bounds: points beyond these (or not finite) are refused (`preprocess.PointBounds`;
+            None: finiteness only).
+        drop_invalid: drop such points instead of refusing the sweep: `segment` gives them
+            label 0, and `dropped` counts them after each call.
         """
         self.model = model
         self.threads = check_threads(threads)
@@ -91,6 +135,9 @@ class Pipeline:
             )
             for name, contract in model.contracts.items()
         }
+        self.bounds = bounds
+        self.drop_invalid = bool(drop_invalid)
+        self.dropped = 0
         self.timings: dict[str, float] = {}
         self._grid: GridTables | None = None
 
@@ -102,9 +149,11 @@ class Pipeline:
         provider: str | dict[str, str] | None = None,
         precision: str | None = None,
         verify: bool = True,
+        **options,
     ) -> Pipeline:
-        """Open a model directory (hashes checked unless verify=False)."""
-        return cls(read_model_dir(path, verify=verify), threads, provider, precision)
+        """Open a model directory (hashes checked unless verify=False); `options` are the
+        remaining arguments of `Pipeline` (bounds, drop_invalid)."""
+        return cls(read_model_dir(path, verify=verify), threads, provider, precision, **options)
 
     def describe(self) -> dict:
         """Where each graph runs and with what, for reports: {graph: {provider, precision}},
@@ -134,13 +183,24 @@ class Pipeline:
         self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
         return out
 
+    def valid(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(the points to run, bool [N] mask of them or None if all): with drop_invalid the
+        invalid rows are split off and counted in `dropped`; otherwise `prepare` refuses them."""
+        self.dropped = 0
+        if not self.drop_invalid or not isinstance(points, np.ndarray) or points.ndim != 2:
+            return points, None
+        kept, keep = drop_invalid(points, self.bounds)
+        self.dropped = int(len(points) - len(kept))
+        return (kept, keep) if self.dropped else (points, None)
+
     def prepare(self, points: np.ndarray) -> PreparedPoints:
-        return self._timed("preprocess", lambda: prepare_points(points, self.config))
+        return self._timed("preprocess", lambda: prepare_points(points, self.config, self.bounds))
 
     def tpv(self, prepared: PreparedPoints) -> dict[str, np.ndarray]:
         """Projector + backbone: the backbone's outputs by name (the hidden-wide TPV rows
         tpv_{hw,wd,dh}, (R_p, H) each, and for occupancy models the grid tables)."""
-        feed = self._timed("preprocess", lambda: projector_feed(prepared))
+        contract = self.model.contracts["projector"]
+        feed = self._timed("preprocess", lambda: projector_feed(prepared, contract))
         planes = self._timed("projector", lambda: self.sessions["projector"].run(feed))
         backbone = self.sessions["backbone"]
         out = self._timed("backbone", lambda: backbone.run(dict(zip(PLANES, planes))))
@@ -209,15 +269,24 @@ class Pipeline:
     def segment(self, points: np.ndarray, return_logits: bool = False):
         """Per-point labels uint8 [N] (1..16), and the logits (N, classes) if asked."""
         self.timings = {}
-        prepared = self.prepare(points)
+        run, keep = self.valid(points)
+        prepared = self.prepare(run)
         logits = self.query(self.tpv(prepared), prepared.queries)
         labels = labels_from_logits(logits, "seg")
+        if keep is not None:  # dropped points: label 0, logits NaN
+            full = np.zeros(len(keep), np.uint8)
+            full[keep] = labels
+            labels = full
+            if return_logits:
+                every = np.full((len(keep), logits.shape[1]), np.nan, np.float32)
+                every[keep] = logits
+                logits = every
         return (labels, logits) if return_logits else labels
 
     def occupancy_logits(self, points: np.ndarray) -> np.ndarray:
         """Coarse occupancy logits (classes, X/r, Y/r, Z/r), e.g. (17, 256, 256, 20)."""
         self.timings = {}
-        return self.grid_logits(self.tpv(self.prepare(points)))
+        return self.grid_logits(self.tpv(self.prepare(self.valid(points)[0])))
 
     def occupancy(self, points: np.ndarray, return_coarse: bool = False):
         """Occupancy labels uint8 (X, Y, Z), e.g. [512, 512, 40] with 0 = empty, streamed; and
@@ -225,5 +294,15 @@ class Pipeline:
         if self.config.occ_coarse_ratio != 2:
             raise ValueError("the streamed upsampling supports occ_coarse_ratio = 2 only")
         coarse = self.occupancy_logits(points)
+        check_finite(coarse, "coarse voxels", axis=0)
         labels = self._timed("upsample", lambda: occupancy_argmax(coarse, threads=self.threads))
         return (labels, coarse) if return_coarse else labels
+
+    # -- streams -------------------------------------------------------------------------------
+
+    def stream(self, sweeps, **options):
+        """Answer every key sweep of a stream of sweeps (`stream.run_stream`: options, the
+        merge, the overlap of consecutive frames); returns its `StreamReport`."""
+        from .stream import run_stream
+
+        return run_stream(self, sweeps, **options)

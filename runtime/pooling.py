@@ -9,8 +9,11 @@ sweep) and its ScatterND(max) is not thread-safe with repeated indices (microsof
     level 1: each slot's points (sorted by slot) in runs of ARITY, a run padded with its own first
              point -> one row per run = max of the run's rows
     level l: the rows of every slot that still has more than one, again in runs of ARITY
-    ...      until every slot has one row (POOL_DEPTH levels: up to ARITY ** POOL_DEPTH points in
-             a slot)
+    ...
+    level POOL_DEPTH: every slot still holding several rows, in one run as wide as the widest
+             (each padded with its own first row), so no slot is ever too full: the width is
+             ARITY unless a slot holds more than ARITY ** POOL_DEPTH points (the level's width
+             is a dynamic axis of the graph)
 
 Every level only gathers (no write conflicts: threads are safe, results bitwise deterministic).
 A level with nothing left to reduce gets two dummy rows, so no tensor is ever empty. `rows`
@@ -26,6 +29,9 @@ import numpy as np
 
 ARITY = 4
 POOL_DEPTH = 8
+#: The points one slot can hold in a model directory of format 3, whose last level is ARITY
+#: wide; later exports take any number.
+FIXED_TREE_POINTS = ARITY**POOL_DEPTH
 #: Rows of a level that has nothing left to reduce (never an empty tensor).
 DUMMY_ROWS = 2
 
@@ -48,6 +54,10 @@ def pool_tree(point_slot: np.ndarray, num_cells: int, groups: int) -> PoolTree:
     Args:
         point_slot: int64 [N] slot per point in [0, M * K]; M * K is the sink (pooled nowhere).
         num_cells: M occupied cells; groups: K.
+
+    Returns:
+        POOL_DEPTH levels of width ARITY, the last one wider where a slot holds more than
+        ARITY ** POOL_DEPTH points.
     """
     num_slots = num_cells * groups
     order = np.argsort(point_slot, kind="stable")
@@ -57,7 +67,7 @@ def pool_tree(point_slot: np.ndarray, num_cells: int, groups: int) -> PoolTree:
     final = np.full(num_slots, -1, np.int64)
     levels: list[np.ndarray] = []
     offset = 0  # first row of this level in the concatenated table
-    for _ in range(POOL_DEPTH):
+    for depth in range(1, POOL_DEPTH + 1):
         n = len(grp)
         if n == 0:
             levels.append(np.zeros((DUMMY_ROWS, ARITY), np.int64))
@@ -65,15 +75,17 @@ def pool_tree(point_slot: np.ndarray, num_cells: int, groups: int) -> PoolTree:
             continue
         starts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])  # (G,)
         counts = np.diff(np.r_[starts, n])
+        # the last level takes each slot's rows in one run, as wide as the fullest slot
+        arity = ARITY if depth < POOL_DEPTH else max(ARITY, int(counts.max()))
         member_group = np.repeat(np.arange(len(starts)), counts)
         rank = np.arange(n) - starts[member_group]
-        runs = -(-counts // ARITY)  # ceil
+        runs = -(-counts // arity)  # ceil
         first_run = np.r_[0, np.cumsum(runs)[:-1]]
-        out_row = first_run[member_group] + rank // ARITY
-        table = np.empty((int(runs.sum()), ARITY), np.int64)
-        lead = rank % ARITY == 0
+        out_row = first_run[member_group] + rank // arity
+        table = np.empty((int(runs.sum()), arity), np.int64)
+        lead = rank % arity == 0
         table[out_row[lead]] = src[lead, None]  # pad every run with its first row
-        table[out_row, rank % ARITY] = src
+        table[out_row, rank % arity] = src
         done = runs == 1
         final[grp[starts[done]]] = offset + first_run[done]
         # next level: the runs of slots that still have several rows
@@ -81,35 +93,12 @@ def pool_tree(point_slot: np.ndarray, num_cells: int, groups: int) -> PoolTree:
         src = np.flatnonzero(again)
         grp = np.repeat(grp[starts], runs)[again]
         if len(table) < DUMMY_ROWS:
-            table = np.concatenate([table, np.zeros((DUMMY_ROWS - len(table), ARITY), np.int64)])
+            table = np.concatenate([table, np.zeros((DUMMY_ROWS - len(table), arity), np.int64)])
         levels.append(table)
         offset += len(table)
-    if len(grp):
-        raise ValueError(
-            f"a pooling slot holds more than {ARITY**POOL_DEPTH:,} points; split the sweep or "
-            "use a finer partition"
-        )
+    assert not len(grp)  # the last level closed every slot
     final[final < 0] = offset  # the zero row
     return PoolTree(tuple(levels), final.reshape(num_cells, groups))
 
 
-def pool_reference(features: np.ndarray, point_slot: np.ndarray, num_slots: int) -> np.ndarray:
-    """Scatter-max of features [N, C] into num_slots slots (0 where empty), for tests."""
-    out = np.full((num_slots, features.shape[1]), -np.inf, features.dtype)
-    keep = point_slot < num_slots
-    np.maximum.at(out, point_slot[keep], features[keep])
-    out[np.isneginf(out)] = 0
-    return out
-
-
-def pool_with_tree(features: np.ndarray, tree: PoolTree) -> np.ndarray:
-    """The tree's pooling in numpy [M * K, C], for tests (the graph does the same)."""
-    rows, outs = features, []
-    for level in tree.levels:
-        rows = rows[level].max(axis=1)
-        outs.append(rows)
-    table = np.concatenate(outs + [np.zeros((1, features.shape[1]), features.dtype)])
-    return table[tree.rows.ravel()]
-
-
-__all__ = ["ARITY", "POOL_DEPTH", "PoolTree", "pool_reference", "pool_tree", "pool_with_tree"]
+__all__ = ["ARITY", "POOL_DEPTH", "PoolTree", "pool_tree"]

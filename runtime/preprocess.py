@@ -4,7 +4,8 @@ Written once, in numpy, and used by both the deployed pipeline and the PyTorch m
 always see identical integer indices (float-to-cell rounding can never differ between them).
 
 All index bookkeeping happens here, on the host: onnxruntime's Unique is slow, and integer index
-maths inside an exported graph is where exporters go wrong (SPEC 13).
+maths inside an exported graph is where exporters go wrong (docs/performance.md, "Facts about
+onnxruntime").
 
 Slot layout, per plane p with kept axes (a, b) of sizes (U, V) and pooled axis c:
     flat cell   = i_a * V + i_b                     in [0, U * V)
@@ -34,6 +35,66 @@ FEATURES = 10
 
 class PointsError(ValueError):
     """Input points that cannot be used; the message says what was expected and what was found."""
+
+
+@dataclass(frozen=True)
+class PointBounds:
+    """Physical bounds of a valid point: beyond them a value is finite but absurd (a sensor
+    fault or a mis-read file) and would overflow the point MLP's batch statistics, so a sweep
+    holding such points is refused (or, with drop_invalid, loses them).
+
+    Attributes:
+        max_coordinate: metres; |x|, |y| and |z| above it are refused (a LiDAR sees < 300 m).
+        intensity: (low, high) of column 4: nuScenes intensities are 0..255 and KITTI
+            remissions 0..1. Another sensor's range needs its own bounds.
+        max_fifth: |column 5| above it is refused (a ring index 0..127 or a time lag in s).
+    """
+
+    max_coordinate: float = 1000.0
+    intensity: tuple[float, float] = (0.0, 255.0)
+    max_fifth: float = 1000.0
+
+    def invalid(self, points: np.ndarray) -> np.ndarray:
+        """bool [N]: rows beyond the bounds or not finite, on the input's own dtype (before any
+        cast to float32 could turn a large float64 into inf)."""
+        bad = ~np.isfinite(points).all(axis=1)
+        with np.errstate(invalid="ignore"):
+            bad |= (np.abs(points[:, :3]) > self.max_coordinate).any(axis=1)
+            bad |= (points[:, 3] < self.intensity[0]) | (points[:, 3] > self.intensity[1])
+            if points.shape[1] > 4:
+                bad |= np.abs(points[:, 4]) > self.max_fifth
+        return bad
+
+    def describe(self, points: np.ndarray, bad: np.ndarray) -> str:
+        """What the invalid rows hold, for the error message."""
+        rows = points[bad]
+        parts = []
+        finite = np.isfinite(rows).all(axis=1)
+        if (~finite).any():
+            parts.append(f"{int((~finite).sum())} hold NaN or Inf")
+        rows = rows[finite]
+        if len(rows):
+            far = (np.abs(rows[:, :3]) > self.max_coordinate).any(axis=1)
+            if far.any():
+                parts.append(
+                    f"{int(far.sum())} have a coordinate beyond {self.max_coordinate:g} m "
+                    f"(largest |value| {float(np.abs(rows[:, :3]).max()):.3g})"
+                )
+            lo, hi = self.intensity
+            out = (rows[:, 3] < lo) | (rows[:, 3] > hi)
+            if out.any():
+                parts.append(
+                    f"{int(out.sum())} have an intensity outside [{lo:g}, {hi:g}] (found "
+                    f"{float(rows[out, 3].min()):.3g} .. {float(rows[out, 3].max()):.3g})"
+                )
+            if rows.shape[1] > 4:
+                fifth = np.abs(rows[:, 4]) > self.max_fifth
+                if fifth.any():
+                    parts.append(f"{int(fifth.sum())} have |column 5| > {self.max_fifth:g}")
+        return "; ".join(parts)
+
+
+DEFAULT_BOUNDS = PointBounds()
 
 
 @dataclass(frozen=True)
@@ -78,14 +139,16 @@ class PreparedPoints:
         return int(self.features.shape[0])
 
 
-def check_points(points: np.ndarray) -> np.ndarray:
+def check_points(points: np.ndarray, bounds: PointBounds | None = DEFAULT_BOUNDS) -> np.ndarray:
     """Validate raw points and return them as float32 [N, 5] (a 4-column input gets e = 0).
 
     Args:
         points: [N, 4] (x, y, z, intensity) or [N, 5] (x, y, z, intensity, e) of a float dtype.
+        bounds: refuse points beyond these (`PointBounds`); None checks finiteness only.
 
     Raises:
-        PointsError: wrong type, rank, column count or dtype, no points, or non-finite values.
+        PointsError: wrong type, rank, column count or dtype, fewer than 2 points, non-finite
+            values, or values beyond the bounds.
     """
     if not isinstance(points, np.ndarray):
         raise PointsError(f"points must be a numpy array, got {type(points).__name__}")
@@ -106,15 +169,25 @@ def check_points(points: np.ndarray) -> np.ndarray:
             "points has 1 row; the point MLP normalises with batch statistics over the sweep "
             "and needs at least 2 points"
         )
-    bad = ~np.isfinite(points).all(axis=1)
+    bad = (bounds or PointBounds(np.inf, (-np.inf, np.inf), np.inf)).invalid(points)
     if bad.any():
+        what = (bounds or PointBounds(np.inf, (-np.inf, np.inf), np.inf)).describe(points, bad)
         raise PointsError(
-            f"{int(bad.sum())} of {points.shape[0]} points hold NaN or Inf; drop them first "
-            "(pointocc_runtime.drop_non_finite) or fix the reader"
+            f"{int(bad.sum())} of {points.shape[0]} points are invalid: {what}. Fix the reader "
+            "or the sensor, or drop them (Pipeline(drop_invalid=True), `--drop-invalid`; their "
+            "labels are then 0), or pass bounds for this sensor (PointBounds)"
         )
     out = np.zeros((points.shape[0], 5), np.float32)
     out[:, : points.shape[1]] = points
     return out
+
+
+def drop_invalid(
+    points: np.ndarray, bounds: PointBounds | None = DEFAULT_BOUNDS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Split off the rows that `check_points` would refuse: (kept rows, bool [N] mask of kept)."""
+    keep = ~(bounds or PointBounds(np.inf, (-np.inf, np.inf), np.inf)).invalid(points)
+    return points[keep], keep
 
 
 def drop_non_finite(points: np.ndarray) -> tuple[np.ndarray, int]:
@@ -150,17 +223,20 @@ def to_cell_units(polar: np.ndarray, config: PointOccConfig) -> np.ndarray:
     return (np.clip(polar, lo, hi - CLIP_EPS) - lo) / cell
 
 
-def prepare_points(points: np.ndarray, config: PointOccConfig) -> PreparedPoints:
+def prepare_points(
+    points: np.ndarray, config: PointOccConfig, bounds: PointBounds | None = DEFAULT_BOUNDS
+) -> PreparedPoints:
     """Raw points -> features, cell indices, head queries and per-plane scatter slots.
 
     Args:
         points: float [N, 4] or [N, 5] in the LiDAR frame (x right, y forward, z up).
         config: the model's config (its partition and groups).
+        bounds: points beyond these are refused (`check_points`).
 
     Returns:
         PreparedPoints with N rows, in the order of the input.
     """
-    pts = check_points(points)  # (N, 5) float32
+    pts = check_points(points, bounds)  # (N, 5) float32
     polar = cylindrical(pts[:, :3]).astype(np.float64)  # (N, 3) float32 values, raw (unclipped)
     units = to_cell_units(polar, config)  # (N, 3) float64
     cell = np.floor(units).astype(np.int64)  # (N, 3)

@@ -8,9 +8,44 @@ import numpy as np
 import onnxruntime as ort
 
 from .contract import GraphContract
-from .providers import Placement, check_session, session_setup
+from .model_dir import ModelDirError
+from .providers import Placement, ProviderError, check_session, session_setup
 
 ARENA_MODES = ("off", "keep", "shrink")
+
+
+#: onnxruntime's type strings of the contract's dtypes.
+ORT_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
+
+
+class GraphError(ModelDirError):
+    """A graph file that cannot serve its contract; the message names the file and the fix."""
+
+
+def check_io(session: ort.InferenceSession, contract: GraphContract, file: str) -> None:
+    """The session's inputs and outputs must be the contract's: names in order, dtypes, and
+    every static axis (a dynamic axis of the contract may be anything in the file)."""
+    for side, specs, args in (
+        ("inputs", contract.inputs, session.get_inputs()),
+        ("outputs", contract.outputs, session.get_outputs()),
+    ):
+        got = [a.name for a in args]
+        if got != [s.name for s in specs]:
+            raise GraphError(
+                f"{file}: {side} {got} differ from the manifest's {[s.name for s in specs]}; "
+                "re-export the model directory"
+            )
+        for spec, arg in zip(specs, args):
+            shape = list(arg.shape)
+            static_ok = len(shape) == len(spec.shape) and all(
+                not isinstance(want, int) or have == want for want, have in zip(spec.shape, shape)
+            )
+            if arg.type != ORT_TYPES.get(spec.dtype) or not static_ok:
+                raise GraphError(
+                    f"{file}: {side[:-1]} {spec.name} is {arg.type} {shape} in the file, the "
+                    f"manifest declares {spec.dtype} {list(spec.shape)}: the graph belongs to "
+                    "another model; re-export the model directory"
+                )
 
 
 class GraphSession:
@@ -60,15 +95,18 @@ class GraphSession:
         self.contract = contract
         self.placement = placement or Placement()
         providers = session_setup(self.placement, options, threads)
-        self.session = ort.InferenceSession(str(path), options, providers=providers)
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=providers)
+        except Exception as err:  # onnxruntime's own exception types, one per status code
+            if isinstance(err, ProviderError):
+                raise
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise GraphError(
+                f"{Path(path).name}: onnxruntime could not load it ({reason}); the file is "
+                "damaged or not this model's graph: re-export the model directory"
+            ) from None
         check_session(self.session, self.placement, contract.name)
-        got_in = [i.name for i in self.session.get_inputs()]
-        got_out = [o.name for o in self.session.get_outputs()]
-        if got_in != contract.input_names or got_out != contract.output_names:
-            raise ValueError(
-                f"{Path(path).name}: inputs {got_in} / outputs {got_out} differ from the "
-                f"manifest's {contract.input_names} / {contract.output_names}; re-export"
-            )
+        check_io(self.session, contract, Path(path).name)
 
     def run(self, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Run with {input name: array}; returns the outputs in contract order."""

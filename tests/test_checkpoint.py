@@ -1,4 +1,4 @@
-"""Checkpoints: the original's key names (SPEC 11) load with strict=True; our files round-trip."""
+"""Checkpoints: the original's key names load with strict=True; our files round-trip."""
 
 import json
 
@@ -10,8 +10,8 @@ from pointocc_runtime.config import PoolingMismatchError, get_config
 
 
 def original_keys(config) -> dict[str, tuple[int, ...]]:
-    """Every state-dict entry of the authors' model and its shape, written from SPEC 11 and the
-    config alone (not from this package's modules)."""
+    """Every state-dict entry of the authors' model and its shape, written from the original's
+    module layout and the config alone (not from this package's modules)."""
     c, k = config.point_channels, config.groups
     keys: dict[str, tuple[int, ...]] = {}
     t = "lidar_tokenizer."

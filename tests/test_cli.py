@@ -4,9 +4,13 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from pointocc.cli import main
+from pointocc_runtime.config import get_config
+
+NANO_OCC = get_config("nano-occ")
 
 
 def run_json(capsys, *argv) -> dict:
@@ -25,7 +29,7 @@ def test_info_json_has_exactly_the_documented_keys(capsys):
 
 
 def test_info_macs_of_the_paper_model_match_the_spec_figures(capsys):
-    """SPEC 13 counts 1,220 GFLOP (2 x MAC) at N = 250k: projector 96, Swin 674, FPN 54,
+    """A faithful rebuild counts 1,220 GFLOP (2 x MAC) at N = 250k: projector 96, Swin 674, FPN 54,
     head 395 GFLOP; the paper plots about 590-610 G for the full model."""
     macs = run_json(capsys, "info", "--config", "occ", "--points", "250000", "--json")["macs"]
     expected = {"projector": 96e9, "backbone": 674e9, "neck": 54e9, "head": 395e9}
@@ -49,11 +53,17 @@ def test_info_shapes_cover_every_graph_boundary(capsys):
 def test_demo_exports_runs_and_reports_parity_and_timings(capsys, tmp_path):
     doc = run_json(
         capsys, "demo", "--config", "nano-seg", "--points", "3000", "--repeats", "2",
-        "--runs", "1", "--out", str(tmp_path / "model"), "--json",
+        "--runs", "1", "--out", str(tmp_path / "model"), "--render", str(tmp_path / "demo.png"),
+        "--json",
     )  # fmt: skip
     assert doc["parity"]["passed"] is True
+    # a toy sweep of --points points has no ground truth: the prediction alone
+    assert doc["render"]["panels"] == ["prediction, from above", "prediction, range image"]
+    assert "is for nano-seg" in doc["speedup_note"] and "paper-size `seg`" in doc["speedup_note"]
     assert set(doc["bench"]["stages"]) == {"preprocess", "projector", "backbone", "head"}
-    assert doc["bench"]["speedup_vs_torch"] > 0
+    bench = doc["bench"]  # the speed-up is the ratio of the two medians in the same document
+    expected = bench["torch_total_ms"]["p50"] / bench["total_ms"]["p50"]
+    assert bench["speedup_vs_torch"] == pytest.approx(expected, rel=1e-12)
     assert (tmp_path / "model" / "manifest.json").is_file()
 
 
@@ -69,3 +79,129 @@ def test_runtime_side_imports_do_not_import_torch(module):
     code = f"import sys, {module}; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_version_prints_the_package_version(capsys):
+    from pointocc import __version__
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.strip() == f"pointocc {__version__}"
+
+
+def test_every_option_of_every_command_has_help_text():
+    import argparse
+
+    from pointocc.cli import build_parser
+
+    commands = next(
+        a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)
+    ).choices
+    missing = [
+        f"{name} {'/'.join(action.option_strings) or action.dest}"
+        for name, sub in commands.items()
+        for action in sub._actions
+        if not isinstance(action, argparse._HelpAction) and not action.help
+    ]
+    assert missing == []
+
+
+def test_infer_json_render_and_ply_of_an_occupancy_model(capsys, tmp_path, exported):
+    from pointocc_runtime.formats import read_ply
+
+    model_dir, _ = exported("nano-occ")
+    doc = run_json(
+        capsys, "infer", "--model", str(model_dir), "--out", str(tmp_path / "grid.npy"),
+        "--render", str(tmp_path / "grid.png"), "--ply", str(tmp_path / "grid.ply"), "--json",
+    )  # fmt: skip
+    grid = np.load(tmp_path / "grid.npy")
+    assert doc["shape"] == [128, 128, 16] and doc["points"] == 30_000 and doc["task"] == "occ"
+    assert set(doc["timings_ms"]) == {"preprocess", "projector", "backbone", "head", "upsample"}
+    present = [NANO_OCC.class_names[c] for c in np.unique(grid) if c != 0]
+    assert doc["render"]["legend"] == [*present, "ego vehicle"]
+    assert (tmp_path / "grid.png").stat().st_size > 10_000
+    rows = read_ply(tmp_path / "grid.ply")
+    assert doc["ply"]["vertices"] == len(rows) == int((grid != 0).sum())
+
+
+def test_info_model_prints_the_card_with_file_hashes(capsys, exported):
+    from pointocc_runtime.model_dir import sha256_file
+
+    model_dir, _ = exported("nano-occ")
+    card = run_json(capsys, "info", "--model", str(model_dir), "--json")
+    assert card["config"]["name"] == "nano-occ" and card["precision"] == "fp32"
+    assert card["weights"]["source"] == "fresh" and card["weights"]["seed"] == 0
+    assert len(card["weights"]["fingerprint"]) == 64
+    assert card["checked_on"][0]["provider"] == "cpu"
+    assert set(card["files"]) == {
+        "projector.onnx", "backbone.onnx", "head.onnx", "grid_head.onnx", "manifest.json"
+    }  # fmt: skip
+    for name, f in card["files"].items():
+        assert f["sha256"] == sha256_file(model_dir / name)
+        assert f.get("matches_manifest", True) is True
+    assert main(["info", "--model", str(model_dir)]) == 0
+    assert "fresh random weights (seed 0)" in capsys.readouterr().out
+
+
+def test_eval_render_dir_draws_one_picture_per_frame(capsys, tmp_path, exported):
+    model_dir, _ = exported("nano-occ")
+    out = tmp_path / "pictures"
+    doc = run_json(
+        capsys, "eval", "--model", str(model_dir), "--data", "synthetic:2",
+        "--render-dir", str(out), "--json",
+    )  # fmt: skip
+    assert doc["task"] == "occ"
+    assert sorted(p.name for p in out.iterdir()) == [
+        "synthetic-1000000.png", "synthetic-1000001.png"
+    ]  # fmt: skip
+    assert "\r" not in capsys.readouterr().err  # no progress line when stderr is not a terminal
+
+
+def test_render_draws_a_saved_prediction_against_a_data_frame(capsys, tmp_path):
+    from pointocc.data.synthetic import make_scene
+
+    scene = make_scene(1_000_000, occ_size=NANO_OCC.occ_size, occ_range=NANO_OCC.occ_range)
+    np.save(tmp_path / "pred.npy", scene.occupancy)
+    doc = run_json(
+        capsys, "render", "--pred", str(tmp_path / "pred.npy"), "--data", "synthetic:1",
+        "--config", "nano-occ", "--out", str(tmp_path / "r.png"), "--json",
+    )  # fmt: skip
+    assert doc["frame"] == "synthetic-1000000"
+    assert doc["panels"][2] == "errors, from above"
+    np.save(tmp_path / "odd.npy", np.zeros((7, 7, 7), np.uint8))
+    assert (
+        main(["render", "--pred", str(tmp_path / "odd.npy"), "--out", str(tmp_path / "o.png")]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "cannot tell the config of labels of shape [7, 7, 7]" in err and "--config" in err
+
+
+def test_plot_draws_a_run_folder_and_refuses_a_folder_without_a_log(capsys, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    train = [{"iter": i, "loss": 3 / i, "ce": 2 / i, "lovasz": 1 / i, "lr": 1e-4, "grad_norm": 1}
+             for i in range(1, 21)]  # fmt: skip
+    val = [{"iter": 10 * e, "epoch": e, "task": "seg", "miou": 0.1 * e,
+            "iou": {"car": 0.2 * e, "vegetation": None}} for e in (1, 2)]  # fmt: skip
+    (run / "train_log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in train))
+    (run / "eval_log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in val))
+    doc = run_json(capsys, "plot", str(run), "--json")
+    assert doc == {"png": str(run / "curves.png"), "iterations": 20, "epochs": 2}
+    assert (run / "curves.png").stat().st_size > 10_000
+    assert main(["plot", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("pointocc plot: error:") and "train_log.jsonl" in err
+
+
+def test_progress_line_is_a_bar_with_a_count():
+    import io
+
+    from pointocc.progress import Progress
+
+    stream = io.StringIO()
+    bar = Progress("eval", 4, enabled=True, stream=stream)
+    bar.update(1, "frame a")
+    assert bar.line().startswith("[######..................] 1/4 eval")
+    assert "frame a" in stream.getvalue()
+    assert Progress("eval", 4, stream=io.StringIO()).enabled is False  # not a terminal

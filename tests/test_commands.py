@@ -9,6 +9,7 @@ import contextlib
 import io
 import json
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -271,8 +272,14 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
 # -- bench ---------------------------------------------------------------------------------------
 
 
-def check_bench(doc: dict, stages: set[str], points: int, runs: int) -> None:
-    """Keys, stage names and positive, ordered times of a bench document."""
+def peak_rss_mb() -> float:
+    """This process's peak resident set so far, in MB (Linux reports ru_maxrss in KB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def check_bench(doc: dict, stages: set[str], points: int, runs: int, rss_before: float) -> None:
+    """Keys, stage names and positive, ordered times of a bench document; its peak RSS is this
+    process's (bench runs in it), so it lies between the peak before the command and after it."""
     assert doc["points"] == points and doc["runs"] == runs
     assert set(doc["stages"]) == stages
     for name, stage in doc["stages"].items():
@@ -282,25 +289,28 @@ def check_bench(doc: dict, stages: set[str], points: int, runs: int) -> None:
     assert 0 < doc["total_ms"]["p50"] <= doc["total_ms"]["p90"]
     # with two runs the median is the mean, and each frame's total covers its stages
     assert sum(s["p50_ms"] for s in doc["stages"].values()) <= doc["total_ms"]["p50"] + 1e-6
-    assert doc["peak_rss_mb"] > 0
+    assert rss_before <= doc["peak_rss_mb"] <= peak_rss_mb()
 
 
 def test_bench_occ_json_reports_every_stage(occ_dir, sweep_file, capsys):
     """`bench --json` on nano-occ: stages preprocess, projector, backbone, head and upsample,
-    each with p50_ms and p90_ms, total_ms {p50, p90} and peak_rss_mb, all positive."""
+    each with p50_ms and p90_ms, total_ms {p50, p90} (positive, ordered) and this process's
+    peak_rss_mb."""
     argv = ["bench", "--model", occ_dir, "--points", sweep_file, "--runs", "2", "--json"]
+    rss_before = peak_rss_mb()
     doc = run_json(capsys, argv)
     assert set(doc) == BENCH_KEYS
-    check_bench(doc, OCC_STAGES, len(read_nuscenes(sweep_file)), 2)
+    check_bench(doc, OCC_STAGES, len(read_nuscenes(sweep_file)), 2, rss_before)
 
 
 def test_bench_with_torch_reports_the_speedup(seg_dir, sweep_file, capsys):
     """`bench --torch --json` on nano-seg adds torch_total_ms {p50, p90} and speedup_vs_torch =
     torch p50 / onnx p50."""
     argv = ["bench", "--model", seg_dir, "--points", sweep_file, "--runs", "2", "--json"]
+    rss_before = peak_rss_mb()
     doc = run_json(capsys, [*argv, "--torch"])
     assert set(doc) == BENCH_KEYS | {"torch_total_ms", "speedup_vs_torch"}
-    check_bench(doc, SEG_STAGES, len(read_nuscenes(sweep_file)), 2)
+    check_bench(doc, SEG_STAGES, len(read_nuscenes(sweep_file)), 2, rss_before)
     torch_ms = doc["torch_total_ms"]
     assert set(torch_ms) == {"p50", "p90"}
     assert 0 < torch_ms["p50"] <= torch_ms["p90"]

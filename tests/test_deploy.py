@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from pooling_reference import pool_reference, pool_with_tree
 
 from pointocc.model import PointOcc, projector_inputs
 from pointocc.model.deploy import (
@@ -21,7 +22,7 @@ from pointocc.model.projector import STAT_BLOCK, BatchStatNorm, point_mlp
 from pointocc.model.swin import PatchMerging
 from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.pipeline import projector_feed
-from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_reference, pool_tree, pool_with_tree
+from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_tree
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
 from pointocc_runtime.sampling import axis_taps, grid_tables, point_tables
 from pointocc_runtime.synthetic import toy_sweep
@@ -87,10 +88,33 @@ def test_pool_tree_equals_scatter_max_bitwise(seed):
     assert np.array_equal(pool_with_tree(features, tree), pool_reference(features, slot, m * k))
 
 
-def test_pool_tree_refuses_a_slot_deeper_than_the_tree():
-    slot = np.zeros(ARITY**POOL_DEPTH + 1, np.int64)
-    with pytest.raises(ValueError, match="more than 65,536 points"):
-        pool_tree(slot, 1, 1)
+def test_pool_tree_pools_a_slot_fuller_than_the_fixed_tree_in_a_wider_last_level():
+    """ARITY ** POOL_DEPTH = 65,536 points fill a tree of fixed width; more widen the last level
+    (a dynamic axis of the projector) instead of being refused."""
+    rng = np.random.default_rng(0)
+    n = 3 * ARITY**POOL_DEPTH + 5
+    slot = np.zeros(n, np.int64)
+    slot[: n // 3] = 1  # slot 1: 65,538 points, slot 0: 131,079 (two overflow a fixed tree)
+    features = rng.standard_normal((n, 3)).astype(np.float32)
+    tree = pool_tree(slot, 1, 2)
+    assert all(level.shape[1] == ARITY for level in tree.levels[:-1])
+    fullest = n - n // 3
+    assert tree.levels[-1].shape[1] == -(-fullest // ARITY ** (POOL_DEPTH - 1))
+    assert np.array_equal(pool_with_tree(features, tree), pool_reference(features, slot, 2))
+
+
+def test_a_fixed_width_projector_refuses_a_sweep_that_overflows_it():
+    from pointocc_runtime.contract import contracts
+
+    config = get_config("nano-seg")
+    pts = np.zeros((ARITY**POOL_DEPTH + 10, 5), np.float32)
+    pts[:, 0], pts[:, 3] = 5.0, 10.0  # every point in one cell
+    prepared = prepare_points(pts, config)
+    old = contracts(config, wide_last=False)["projector"]
+    with pytest.raises(ValueError, match="more than 65,536 points.*re-export"):
+        projector_feed(prepared, old)
+    feed = projector_feed(prepared, contracts(config)["projector"])
+    assert feed["hw_level8"].shape[1] > ARITY
 
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
@@ -231,3 +255,27 @@ def test_window_order_tables_are_swins_partition(h, w, shift):
     rows = torch.cat([x.reshape(h * w, -1), torch.zeros(1, heads * 2)]).reshape(-1, 2)
     assert torch.equal(rows[into].reshape(ref.shape), ref)
     assert torch.equal(ref.reshape(-1, 2)[back].reshape(1, h * w, -1), x.reshape(1, h * w, -1))
+
+
+def test_graphs_are_a_snapshot_that_later_training_does_not_change():
+    """Every graph module is built from one copy of the weights: changing the model afterwards
+    (as a training step would: the plane MLPs, the neck and the head) changes no graph output."""
+    config = get_config("nano-occ")
+    torch.manual_seed(4)
+    model = PointOcc(config).eval()
+    graphs = model.graphs()
+    prepared = prepare_points(toy_sweep(3000, seed=2), config)
+    feed = [torch.from_numpy(v) for v in projector_feed(prepared).values()]
+    tables = [torch.from_numpy(v) for v in point_tables(prepared.queries, config).values()]
+
+    def outputs() -> list[torch.Tensor]:
+        with torch.no_grad():
+            planes = graphs["projector"](*feed)
+            rows = graphs["backbone"](*planes)
+            return [*planes, *rows, graphs["head"](*rows[:3], *tables)]
+
+    before = outputs()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    assert all(torch.equal(a, b) for a, b in zip(outputs(), before))

@@ -21,6 +21,61 @@ from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import point_tables
 from pointocc_runtime.synthetic import toy_sweep
 
+#: onnx element types of the contracts' dtypes.
+ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64"}
+
+#: Static shapes at the graph boundaries, worked out by hand from the nano presets (C = 32,
+#: hidden 64, 17 classes, 3 x 3 taps per plane): nano-seg's partition is 64 x 44 x 16, so its
+#: neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is 64 x 48 x 8 (rows 32 * 24, 24 * 4,
+#: 4 * 32) with a coarse grid of height 8, so its grid table is (48 + 64, 8 * 64).
+BOUNDARIES = {
+    "nano-seg": {
+        "projector.hw": [1, 32, 64, 44], "projector.wd": [1, 32, 44, 16],
+        "projector.dh": [1, 32, 16, 64], "projector.hw_rows": ["M_hw", 8],
+        "backbone.tpv_hw": [704, 64], "backbone.tpv_wd": [176, 64], "backbone.tpv_dh": [256, 64],
+        "head.hw_index": ["Q", 9], "head.logits": ["Q", 17],
+    },
+    "nano-occ": {
+        "projector.hw": [1, 32, 64, 48], "projector.wd": [1, 32, 48, 8],
+        "projector.dh": [1, 32, 8, 64], "projector.hw_rows": ["M_hw", 4],
+        "backbone.tpv_hw": [768, 64], "backbone.tpv_wd": [96, 64], "backbone.tpv_dh": [128, 64],
+        "backbone.grid_table": [112, 512], "head.logits": ["Q", 17],
+        "grid_head.side_index": ["G", 4], "grid_head.logits": ["G", 8, 17],
+    },
+}  # fmt: skip
+
+
+def file_signature(path) -> dict[str, list[dict]]:
+    """The inputs and outputs an ONNX file declares, read from the file itself: name, dtype,
+    and per axis its size or the name of its dynamic axis."""
+    onx = onnx.load(str(path), load_external_data=False)
+
+    def spec(value) -> dict:
+        t = value.type.tensor_type
+        dims = [d.dim_param if d.HasField("dim_param") else d.dim_value for d in t.shape.dim]
+        return {"name": value.name, "dtype": ONNX_DTYPES[t.elem_type], "shape": dims}
+
+    return {
+        "inputs": [spec(v) for v in onx.graph.input],
+        "outputs": [spec(v) for v in onx.graph.output],
+    }
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_contracts_are_the_files_signatures_and_the_hand_worked_shapes(exported, name):
+    """The manifest's contract of each graph is what its ONNX file declares, and the shapes at
+    the boundaries are the ones worked out by hand (`BOUNDARIES`), not the contract's own maths."""
+    path, model = exported(name)
+    manifest = json.loads((path / "manifest.json").read_text())
+    declared = {}
+    for g in graph_names(model.config):
+        entry = manifest["graphs"][g]
+        signature = file_signature(path / entry["file"])
+        assert {k: entry[k] for k in ("inputs", "outputs")} == signature, g
+        for spec in signature["inputs"] + signature["outputs"]:
+            declared[f"{g}.{spec['name']}"] = spec["shape"]
+    assert {k: declared[k] for k in BOUNDARIES[name]} == BOUNDARIES[name]
+
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name):
@@ -34,12 +89,11 @@ def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name
     assert manifest["opset"] == 18
     assert manifest["classes"]["names"][1] == "barrier"
     assert len(manifest["classes"]["colours"]) == 17
-    expected = contracts(model.config)
     assert manifest["parity"]["rewrite"]["max_rel"] <= MAX_REL
     for g in graph_names(model.config):
         entry = manifest["graphs"][g]
+        assert entry["file"] == f"{g}.onnx"
         assert entry["sha256"] == sha256_file(path / entry["file"])
-        assert {k: entry[k] for k in ("file", "inputs", "outputs")} == expected[g].to_dict()
         assert manifest["parity"]["graphs"][g]["max_rel"] <= MAX_REL
         onx = onnx.load(str(path / entry["file"]), load_external_data=False)
         meta = {p.key: p.value for p in onx.metadata_props}
@@ -56,7 +110,8 @@ def test_every_graph_passes_checker_lint_and_contract(exported, name):
         assert {o.domain for o in onx.opset_import} <= {"", "ai.onnx"}
         assert {n.domain for n in onx.graph.node} <= {"", "ai.onnx"}
     dynamic = {g: c.dynamic_axes for g, c in contracts(model.config).items()}
-    levels = lambda p: tuple(f"T_{p}{i}" for i in range(1, 9))  # noqa: E731
+    # the pooling tree's 8 level lengths, then the last level's width (`pooling.pool_tree`)
+    levels = lambda p: (*(f"T_{p}{i}" for i in range(1, 9)), f"A_{p}")  # noqa: E731
     assert dynamic["projector"] == (
         "N", *levels("hw"), "M_hw", *levels("wd"), "M_wd", *levels("dh"), "M_dh"
     )  # fmt: skip

@@ -1,4 +1,4 @@
-"""Losses (SPEC 8) against straightforward references written with Python loops, on tiny inputs.
+"""Losses against straightforward references written with Python loops, on tiny inputs.
 
 The references follow the definitions literally: a Counter per 2x2x2 block, the Lovasz loss as a
 sum over explicitly sorted errors of Jaccard-loss differences of growing top-k sets, sem_scal and
@@ -41,8 +41,9 @@ ATOL_F32 = 1e-5
 
 
 def reference_block_label(values: list[int]) -> int:
-    """SPEC 8 read literally: all empty -> 0; else the most frequent non-empty value (smallest on
-    ties) if it occurs at least twice, else 255."""
+    """The block rule read literally (docs/model.md, "Training recipe"): all empty -> 0; else
+    the most frequent non-empty value (smallest on ties) if it occurs at least twice, else
+    255."""
     if all(v == 0 for v in values):
         return 0
     counts = Counter(v for v in values if v != 0)
@@ -88,7 +89,7 @@ EDGE_BLOCKS = [
     ([255, 255, 255, 4, 4, 0, 0, 0], 255, "255 is a value like the others"),
     ([255] + [0] * 7, 255, "a lone 255"),
     ([255] * 8, 255, "all unknown"),
-    ([1, 2, 3, 4, 5, 6, 7, 8], 255, "8 distinct classes: SPEC says 255"),
+    ([1, 2, 3, 4, 5, 6, 7, 8], 255, "8 distinct classes: 255, a decision"),
     ([1, 2, 3, 4, 5, 6, 7, 7], 7, "no empty voxel, one pair"),
     ([9] * 8, 9, "full block of one class"),
 ]

@@ -1,4 +1,4 @@
-"""Metrics (SPEC 10) against per-class TP / FP / FN loops, and the absent-class decision.
+"""Metrics against per-class TP / FP / FN loops, and the absent-class decision.
 
 The references count with Python loops over the elements; the module counts with one bincount.
 """

@@ -1,4 +1,5 @@
-"""The whole model: stage shapes (SPEC 4 table), head geometry, occupancy streaming, invariances."""
+"""The whole model: stage shapes (docs/model.md), head geometry, occupancy streaming,
+invariances."""
 
 import math
 from pathlib import Path
@@ -12,7 +13,7 @@ from pointocc.model import (
     PointOcc,
     occupancy_labels,
     projector_inputs,
-    upsample_slabs,
+    trilinear_slabs,
     upsample_tpv,
 )
 from pointocc_runtime.config import PLANES, get_config
@@ -21,14 +22,14 @@ from pointocc_runtime.synthetic import toy_sweep
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
-#: SPEC section 4: stage sizes of each plane for the (480, 360, 32) partition, and the TPV planes
-#: after the neck (SPEC 5).
-SPEC_STAGES = {
+#: Stage sizes of each plane for the (480, 360, 32) partition, and the TPV planes after the neck
+#: (docs/model.md, "Backbone" and "Neck"), written out independently of the config's maths.
+PAPER_STAGES = {
     "hw": [(480, 360), (240, 180), (120, 90), (60, 45)],
     "wd": [(360, 32), (180, 16), (90, 8), (45, 4)],
     "dh": [(32, 480), (16, 240), (8, 120), (4, 60)],
 }
-SPEC_TPV = {"hw": (240, 180), "wd": (180, 16), "dh": (16, 240)}
+PAPER_TPV = {"hw": (240, 180), "wd": (180, 16), "dh": (16, 240)}
 
 
 def stage_shapes_by_hooks(model: PointOcc, planes) -> dict:
@@ -56,20 +57,20 @@ def stage_shapes_by_hooks(model: PointOcc, planes) -> dict:
 
 
 @pytest.mark.parametrize("name", ["occ", "seg"])
-def test_paper_stage_shapes_equal_the_spec_table(name):
+def test_paper_stage_shapes_equal_the_written_out_table(name):
     """Full-size shapes on the meta device (no arithmetic, so this is fast)."""
     config = get_config(name)
     with torch.device("meta"):
         model = PointOcc(config).eval()
     c = config.point_channels
-    planes = [torch.empty(1, c, *SPEC_STAGES[p][0], device="meta") for p in PLANES]
+    planes = [torch.empty(1, c, *PAPER_STAGES[p][0], device="meta") for p in PLANES]
     shapes, tpv = stage_shapes_by_hooks(model, planes)
     for p in PLANES:
         got = shapes[p]
-        assert got[0] == ("embed", (SPEC_STAGES[p][0], 96))
+        assert got[0] == ("embed", (PAPER_STAGES[p][0], 96))
         for s in range(4):
-            assert got[1 + s] == (f"stage{s}", (SPEC_STAGES[p][s], 96 * 2**s))
-        assert got[5] == ("neck", torch.Size([1, 192, *SPEC_TPV[p]]))
+            assert got[1 + s] == (f"stage{s}", (PAPER_STAGES[p][s], 96 * 2**s))
+        assert got[5] == ("neck", torch.Size([1, 192, *PAPER_TPV[p]]))
     # the backbone graph ends with the x2 upsampling to the partition
     assert [tuple(x.shape) for x in tpv] == [
         (1, 192, 480, 360),
@@ -163,7 +164,7 @@ def test_streamed_upsampling_equals_whole_volume_interpolation(slab):
     gen = torch.Generator().manual_seed(0)
     coarse = torch.randn(17, 20, 6, 5, generator=gen)
     full = F.interpolate(coarse[None], scale_factor=2, mode="trilinear", align_corners=False)[0]
-    pieces = dict(upsample_slabs(coarse, 2, slab))
+    pieces = dict(trilinear_slabs(coarse, 2, slab))
     streamed = torch.cat([pieces[x0] for x0 in sorted(pieces)], dim=1)
     assert torch.equal(streamed, full)
     labels = occupancy_labels(coarse, 2, slab)
@@ -240,7 +241,7 @@ def test_full_occupancy_model_on_a_real_10_sweep_cloud():
         logits = model.occupancy_logits(tpv)
         labels = occupancy_labels(logits)
     for p in PLANES:
-        assert [s[1][0] for s in shapes[p][1:5]] == SPEC_STAGES[p]
+        assert [s[1][0] for s in shapes[p][1:5]] == PAPER_STAGES[p]
     assert logits.shape == (17, 256, 256, 20)
     assert labels.shape == (512, 512, 40) and labels.dtype == torch.uint8
     assert torch.isfinite(logits).all()

@@ -1,4 +1,4 @@
-"""Point preprocessing (`pointocc_runtime.preprocess`) against a per-point reference (SPEC 2, 7).
+"""Point preprocessing (`pointocc_runtime.preprocess`) against a per-point reference.
 
 The reference below is written point by point: rho = sqrt(x^2 + y^2) and phi = atan2(y, x) with
 numpy's float32 scalar operations on the float32 inputs (the original's numpy arithmetic on its
@@ -22,7 +22,7 @@ from pointocc_runtime.preprocess import occupancy_queries
 FEATURE_RTOL = 1e-6
 FEATURE_ATOL = 1e-6
 
-#: The SPEC's clip margin below each range maximum.
+#: The original's clip margin below each range maximum.
 CLIP_EPS = 1e-3
 
 #: Plane -> (kept axis 0, kept axis 1, pooled axis), axes numbered (rho, phi, z) = (0, 1, 2).
@@ -334,8 +334,14 @@ def test_nano_seg_dropped_cell_holding_only_dropped_points_is_not_occupied():
         (np.zeros((6, 5), np.int64), r"must be floating point.*got dtype int64"),
         (np.zeros((0, 4), np.float32), r"empty \(N = 0\)"),
         (np.zeros((1, 5), np.float32), r"1 row.*at least 2 points"),
-        (np.array([[0, 0, np.nan, 0]] * 3, np.float32), r"3 of 3 points hold NaN or Inf"),
-        (np.array([[1, 2, 3, 4], [np.inf, 0, 0, 0]], np.float64), r"1 of 2 points hold NaN"),
+        (
+            np.array([[0, 0, np.nan, 0]] * 3, np.float32),
+            r"3 of 3 points are invalid: 3 hold NaN or Inf",
+        ),
+        (
+            np.array([[1, 2, 3, 4], [np.inf, 0, 0, 0]], np.float64),
+            r"1 of 2 points are invalid: 1 hold NaN",
+        ),
         ([[1.0, 2.0, 3.0, 4.0]] * 2, r"must be a numpy array, got list"),
     ],
     ids=[
@@ -411,7 +417,7 @@ def test_occupancy_queries_outer_ring_fraction(occ_queries):
     """The share of queries past rho cell 479 equals the exact count of 0.4 m column centres with
     rho > 479 * 50 / 480 m, and that share is 1 - pi r^2 / 102.4^2 = 0.2541 up to the lattice
     error (at most about 8 r / 0.4 of the 256^2 columns = 0.0153). The share clipped to the outer
-    ring (rho > 50 m) is the SPEC's "25%": 1 - pi 50^2 / 102.4^2 = 0.2510 +- 0.0153."""
+    ring (rho > 50 m) is the "25%" of docs/model.md: 1 - pi 50^2 / 102.4^2 = 0.2510 +- 0.0153."""
     rho_units = occ_queries[:, 0]
     outer = (rho_units > 479).mean()
     clipped = (rho_units == np.float32((50.0 - CLIP_EPS) / (50.0 / 480))).mean()

@@ -1,4 +1,5 @@
-"""The projector (SPEC 3) against a brute-force dense reference, on tiny configs only.
+"""The projector (docs/model.md, "Projector") against a brute-force dense reference, on tiny
+configs only.
 
 The reference takes the point features f = model.point_mlp(features) (the point MLP itself is not
 under test), fills a dense [U, V, K, C] buffer with an explicit loop over points using the points'

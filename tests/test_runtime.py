@@ -140,7 +140,10 @@ def test_an_incompatible_model_directory_is_refused(exported, tmp_path):
         (np.zeros((10,), np.float32), r"got shape \[10\]"),
         (np.zeros((10, 4), np.int32), "must be floating point.*int32"),
         (np.zeros((0, 4), np.float32), "empty"),
-        (np.array([[0, 0, 0, 0], [np.nan, 1, 1, 1]], np.float32), "1 of 2 points hold NaN"),
+        (
+            np.array([[0, 0, 0, 0], [np.nan, 1, 1, 1]], np.float32),
+            "1 of 2 points are invalid: 1 hold NaN",
+        ),
         (np.array([[0, 0, 0, 0], [np.inf, 1, 1, 1]], np.float32), "NaN or Inf"),
     ],
 )
@@ -164,7 +167,9 @@ def test_readers_by_extension_and_by_format(tmp_path):
     assert np.array_equal(read_points(tmp_path / "a.pcd.bin"), pts5)
     assert np.array_equal(read_points(tmp_path / "b.bin"), pts5[:, :4])
     assert np.array_equal(read_points(tmp_path / "c.npy"), pts5)
-    assert read_points(tmp_path / "a.pcd.bin", "kitti").shape == (125, 4)
+    # a nuScenes scan read as 4-float records shifts its columns: refused, with the likely format
+    with pytest.raises(PointsError, match="not a kitti point file.*pass --format nuscenes"):
+        read_points(tmp_path / "a.pcd.bin", "kitti")
     toy_sweep(101)[:, :4].tofile(tmp_path / "odd.bin")  # 1616 bytes: 80.8 five-float records
     with pytest.raises(PointsError, match="1616 bytes is not a whole number of 5-float32"):
         read_points(tmp_path / "odd.bin", "nuscenes")

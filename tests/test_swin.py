@@ -1,14 +1,15 @@
-"""Swin backbone (SPEC 4) against a from-scratch reference, and ImageNet weight loading.
+"""Swin backbone (docs/model.md, "Backbone") against a from-scratch reference, and ImageNet
+weight loading.
 
-The reference below re-derives every step of SPEC 4 with explicit indices: each padded token's
-shifted position, window, in-window offset and region label are computed one token at a time;
-attention runs window by window and head by head; the relative position bias is looked up from the
-offset of every token pair; 2x2 merging gathers by slicing. It reads the backbone's weights by
-their state-dict names (SPEC 11) and shares no helper with `pointocc.model.swin`.
+The reference below re-derives every step of the original's Swin with explicit indices: each
+padded token's shifted position, window, in-window offset and region label are computed one token
+at a time; attention runs window by window and head by head; the relative position bias is looked
+up from the offset of every token pair; 2x2 merging gathers by slicing. It reads the backbone's
+weights by their state-dict names (docs/model.md) and shares no helper with `pointocc.model.swin`.
 
 Tolerance: both sides run in float64 on O(1) activations (every output passes a LayerNorm), so they
 agree to about 1e-14; ATOL = 1e-10 leaves room for summation order while every wrong reading of the
-spec that `test_reference_variants_are_distinguishable` tries moves outputs by more than 0.1.
+original that `test_reference_variants_are_distinguishable` tries moves outputs by more than 0.1.
 """
 
 from __future__ import annotations
@@ -42,17 +43,18 @@ CONCAT = ((0, 0), (1, 0), (0, 1), (1, 1))
 
 @dataclasses.dataclass(frozen=True)
 class Variant:
-    """A reading of SPEC 4; the default is the spec, the others are plausible mistakes."""
+    """A reading of the original's Swin; the default is the faithful one, the others are plausible
+    mistakes."""
 
     shift_sign: int = -1  # torch.roll(x, (-3, -3)); +1 rolls the wrong way, 0 never shifts
     use_mask: bool = True  # the 9-region mask in shifted blocks
     mask_on_padded: bool = True  # regions cut on the padded size (False: on the unpadded size)
-    mask_padding: bool = False  # True also masks padded keys (the spec does not)
+    mask_padding: bool = False  # True also masks padded keys (the original does not)
     bias_transposed: bool = False  # True indexes the bias table column-offset-major
     merge_order: str = "unfold"  # "unfold" (c*4 + kh*2 + kw) or "concat" (j*C + c)
 
 
-SPEC = Variant()
+FAITHFUL = Variant()
 
 
 def layer_norm(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
@@ -161,7 +163,7 @@ def gather_2x2(x: Tensor, order: str) -> Tensor:
     return torch.cat([xp[:, r::2, q::2] for r, q in CONCAT], dim=-1)  # feature j * C + c
 
 
-def reference_swin(plane: Tensor, p: Mapping[str, Tensor], v: Variant = SPEC) -> list[Tensor]:
+def reference_swin(plane: Tensor, p: Mapping[str, Tensor], v: Variant = FAITHFUL) -> list[Tensor]:
     """(B, C, H, W) -> stages 1..3 through norm1..3, each (B, D_s, H_s, W_s)."""
     x = patch_embed(plane, p)
     outs = []
@@ -298,12 +300,12 @@ def test_backbone_matches_reference(swin, hw):
     ids=lambda v: ",".join(
         f"{f.name}={getattr(v, f.name)}"
         for f in dataclasses.fields(v)
-        if getattr(v, f.name) != getattr(SPEC, f.name)
+        if getattr(v, f.name) != getattr(FAITHFUL, f.name)
     ),
 )
 def test_reference_variants_are_distinguishable(swin, variant):
-    """Each wrong reading of SPEC 4 (roll direction, no shift, no mask, mask on the unpadded size,
-    masked padding, transposed bias index, concat merge order) differs from the module by more
+    """Each wrong reading of the original (roll direction, no shift, no mask, mask on the unpadded
+    size, masked padding, transposed bias index, concat merge order) differs from the module by more
     than 0.1 at 17x23, so the 1e-10 parity above rules every one of them out."""
     plane = random_plane(17, 23)
     with torch.no_grad():
@@ -361,7 +363,7 @@ def test_relative_position_index_buffer(swin):
 
 
 def backbone_keys() -> set[str]:
-    """The backbone's state-dict names, written out from SPEC 11."""
+    """The backbone's state-dict names, written out from the original's module layout."""
     keys = {
         f"patch_embed_lidar.{m}.{t}" for m in ("projection", "norm") for t in ("weight", "bias")
     }
@@ -379,7 +381,7 @@ def backbone_keys() -> set[str]:
 
 
 def test_state_dict_names_follow_the_original(swin):
-    """The backbone's state dict has exactly the original's `lidar_backbone` names (SPEC 11)."""
+    """The backbone's state dict has exactly the original's `lidar_backbone` names."""
     assert set(swin.state_dict()) == backbone_keys()
 
 

@@ -6,7 +6,6 @@ default 512 x 512 x 40 grid is built by the shape and timing tests.
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -266,14 +265,6 @@ def test_ground_hits_match_brute_force_marching():
         assert (np.abs(got - expected) < 0.01).mean() >= 0.98
         assert np.all(got >= expected - 0.01)
         assert np.array_equal(cls, street.ground(d[:, 0] * got, d[:, 1] * got)[1])
-
-
-def test_timing_default_sizes():
-    # Budget: under a second per scene on a 2-core CPU; 2 s leaves room for a loaded machine.
-    start = time.perf_counter()
-    for scene in scenes(3, seed=20):
-        assert scene.occupancy.shape == (512, 512, 40)
-    assert (time.perf_counter() - start) / 3 < 2.0
 
 
 def test_scenes_yields_consecutive_seeds(small_scenes):

@@ -18,12 +18,25 @@ Conventions (nuScenes):
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# The sweep geometry lives in the runtime, one implementation for training and deployment; its
+# names stay importable from here.
+from pointocc_runtime.sweeps import (  # noqa: F401
+    StampedSweep,
+    Sweep,
+    merge_sweeps,
+    pose_matrix,
+    quaternion_matrix,
+    remove_close,
+    sweep_to_key_matrix,
+    time_lag,
+    transform_sweep,
+)
 
 from .sources import Frame, SourceError
 
@@ -410,156 +423,6 @@ def openoccupancy_resampled(
     return out
 
 
-# ------------------------------------------------------------------------------------------------
-# Geometry
-
-
-def quaternion_matrix(q: Sequence[float]) -> np.ndarray:
-    """Rotation matrix (float64 [3, 3]) of a quaternion [w, x, y, z] (normalised first)."""
-    q = np.asarray(q, np.float64)
-    if q.shape != (4,):
-        raise ValueError(f"a quaternion must be [w, x, y, z], found shape {q.shape}")
-    norm = np.linalg.norm(q)
-    if norm == 0:
-        raise ValueError("a zero quaternion is not a rotation")
-    w, x, y, z = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def pose_matrix(pose: Mapping[str, Any], inverse: bool = False) -> np.ndarray:
-    """Homogeneous float64 [4, 4] of a `{translation, rotation}` record (child -> parent frame).
-
-    Args:
-        pose: a `calibrated_sensor` or `ego_pose` record (translation [3], rotation [w, x, y, z]).
-        inverse: return the parent -> child transform instead.
-    """
-    for key in ("translation", "rotation"):
-        if key not in pose:
-            raise ValueError(f"a pose needs 'translation' and 'rotation', found keys {list(pose)}")
-    r = quaternion_matrix(pose["rotation"])
-    t = np.asarray(pose["translation"], np.float64).reshape(3)
-    m = np.eye(4)
-    if inverse:
-        m[:3, :3], m[:3, 3] = r.T, -r.T @ t
-    else:
-        m[:3, :3], m[:3, 3] = r, t
-    return m
-
-
-def sweep_to_key_matrix(
-    sweep_calib: Mapping[str, Any],
-    sweep_pose: Mapping[str, Any],
-    key_pose: Mapping[str, Any],
-    key_calib: Mapping[str, Any],
-) -> np.ndarray:
-    """float64 [4, 4]: sweep LiDAR -> sweep ego -> global -> key ego -> key LiDAR."""
-    return (
-        pose_matrix(key_calib, inverse=True)
-        @ pose_matrix(key_pose, inverse=True)
-        @ pose_matrix(sweep_pose)
-        @ pose_matrix(sweep_calib)
-    )
-
-
-def transform_sweep(
-    points: np.ndarray,
-    sweep_calib: Mapping[str, Any],
-    sweep_pose: Mapping[str, Any],
-    key_pose: Mapping[str, Any],
-    key_calib: Mapping[str, Any],
-) -> np.ndarray:
-    """Move a sweep's points into the key frame's LiDAR frame.
-
-    Args:
-        points: float [N, C >= 3], x, y, z in the sweep's LiDAR frame, then any features.
-        sweep_calib: the sweep's `calibrated_sensor` record (LiDAR -> ego).
-        sweep_pose: the sweep's `ego_pose` record (ego -> global).
-        key_pose: the key frame's `ego_pose` record.
-        key_calib: the key frame's `calibrated_sensor` record.
-
-    Returns:
-        float32 [N, C], x, y, z in the key frame's LiDAR frame; other columns unchanged.
-    """
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] < 3:
-        raise ValueError(f"points must be [N, C >= 3], found {points.shape}")
-    m = sweep_to_key_matrix(sweep_calib, sweep_pose, key_pose, key_calib)
-    out = np.array(points, np.float32)
-    out[:, :3] = points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    return out
-
-
-@dataclass(frozen=True)
-class Sweep:
-    """One earlier LiDAR sweep, in its own sensor frame.
-
-    Attributes:
-        points: float32 [N, C >= 4], x, y, z, intensity, ... in the sweep's LiDAR frame.
-        time_lag: key-frame time minus sweep time, in seconds (>= 0).
-        calib: the sweep's `calibrated_sensor` record.
-        pose: the sweep's `ego_pose` record.
-    """
-
-    points: np.ndarray
-    time_lag: float
-    calib: Mapping[str, Any]
-    pose: Mapping[str, Any]
-
-
-def remove_close(points: np.ndarray, radius: float = 1.0) -> np.ndarray:
-    """Drop points with |x| < radius and |y| < radius (the devkit's square test, not a circle)."""
-    close = (np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius)
-    return points[~close]
-
-
-def merge_sweeps(
-    key_points: np.ndarray,
-    sweeps: Sequence[Sweep],
-    *,
-    key_calib: Mapping[str, Any],
-    key_pose: Mapping[str, Any],
-    min_distance: float = 1.0,
-) -> np.ndarray:
-    """Stack a key frame and its earlier sweeps in the key frame's LiDAR frame.
-
-    Sweep points with |x| < min_distance and |y| < min_distance in their own sensor frame are
-    dropped first (as the devkit's multi-sweep loader does); key-frame points are all kept, so
-    per-point key-frame labels stay aligned with the first rows.
-
-    Args:
-        key_points: float [N0, C >= 4], x, y, z, intensity, ... in the key LiDAR frame.
-        sweeps: the earlier sweeps, any order (the output keeps it).
-        key_calib: the key frame's `calibrated_sensor` record.
-        key_pose: the key frame's `ego_pose` record.
-        min_distance: half-side of the square around each sweep's sensor whose points are dropped.
-
-    Returns:
-        float32 [N0 + sum(Ni), 5]: x, y, z, intensity, time lag in seconds (0 for key points).
-    """
-    key_points = np.asarray(key_points)
-    if key_points.ndim != 2 or key_points.shape[1] < 4:
-        raise ValueError(
-            f"key points must be [N, C >= 4] (x, y, z, intensity), found {key_points.shape}"
-        )
-    parts = [np.concatenate([key_points[:, :4], np.zeros((len(key_points), 1))], 1)]
-    for i, sweep in enumerate(sweeps):
-        pts = np.asarray(sweep.points)
-        if pts.ndim != 2 or pts.shape[1] < 4:
-            raise ValueError(f"sweep {i}: points must be [N, C >= 4], found {pts.shape}")
-        if sweep.time_lag < 0:
-            raise ValueError(f"sweep {i}: time lag must be >= 0 s, found {sweep.time_lag}")
-        pts = remove_close(pts[:, :4], min_distance)
-        pts = transform_sweep(pts, sweep.calib, sweep.pose, key_pose, key_calib)
-        parts.append(np.concatenate([pts, np.full((len(pts), 1), sweep.time_lag)], 1))
-    return np.concatenate(parts, 0).astype(np.float32)
-
-
 def read_pcd_bin(path: str | Path) -> np.ndarray:
     """Read a nuScenes `.pcd.bin` point file: float32 [N, 5] (x, y, z, intensity, ring)."""
     points = np.fromfile(path, np.float32)
@@ -815,7 +678,7 @@ class NuScenesSource(Sequence):
             sweeps, prev = [], sd["prev"]
             while prev and len(sweeps) < self.sweeps:
                 psd, pcalib, ppose = self._record(prev)
-                lag = 1e-6 * (sd["timestamp"] - psd["timestamp"])
+                lag = time_lag(sd["timestamp"], psd["timestamp"])
                 sweeps.append(
                     Sweep(read_pcd_bin(self.dataroot / psd["filename"]), lag, pcalib, ppose)
                 )
@@ -845,6 +708,42 @@ class NuScenesSource(Sequence):
 
         occupancy = self._read_occupancy(token, scene_token)
         return Frame(token, points, labels, occupancy, point_instances=instances)
+
+    def scene_sweeps(self, scene: str | None = None) -> Iterator[StampedSweep]:
+        """Every LIDAR_TOP sweep of a scene in time order, as a vehicle would deliver them.
+
+        Starts at the oldest sweep before the scene's first key frame (its `prev` chain) and
+        ends at its last key frame. Key frames have key=True and their sample_data token as
+        name, so a `SweepBuffer` of `sweeps` earlier sweeps gives at each key frame the same
+        points as this source's frame.
+
+        Args:
+            scene: a scene name of the source's split (default: its first scene).
+
+        Yields:
+            StampedSweep with float32 [N, 5] points (x, y, z, intensity, ring).
+        """
+        wanted = self.items[0][1]
+        if scene is not None:
+            names = {self.scene_names[s]: s for _, s in self.items}
+            if scene not in names:
+                raise SourceError(
+                    f"scene {scene!r} is not in this source's split; expected one of "
+                    f"{sorted(names)[:5]}"
+                )
+            wanted = names[scene]
+        keys = [t for t, s in self.items if s == wanted]
+        token = keys[0]
+        while self.sample_data[token]["prev"]:
+            token = self.sample_data[token]["prev"]
+        while token:
+            sd, calib, pose = self._record(token)
+            points = read_pcd_bin(self.dataroot / sd["filename"])
+            key = bool(sd["is_key_frame"])
+            yield StampedSweep(points, sd["timestamp"], pose, calib, key, token)
+            if token == keys[-1]:
+                return
+            token = sd["next"]
 
     def _checked_grid(
         self, occ_size: Sequence[int], occ_range: Sequence[float]

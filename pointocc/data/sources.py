@@ -139,6 +139,11 @@ def open_source(spec: str, config: PointOccConfig, split: str = "train") -> Sequ
     """Parse a source string (see the module docstring) into a sequence of Frames."""
     kind, _, rest = spec.partition(":")
     if kind == "synthetic":
+        if rest and not rest.strip().isdigit():
+            raise SourceError(
+                f"--data {spec}: expected synthetic or synthetic:N with N a whole number of "
+                f"scenes, found {rest!r}"
+            )
         count = int(rest) if rest else DEFAULT_SYNTHETIC_SCENES
         if count < 1:
             raise SourceError(f"synthetic:{rest}: need at least one scene")

@@ -8,7 +8,7 @@ It then casts the rays of a nuScenes-like LIDAR_TOP (32 beams from -30.67 to +10
 1084 azimuth steps) against that scene and voxelises the same solids into an OpenOccupancy-style
 grid, so the points, their labels and the occupancy agree by construction.
 
-Conventions (SPEC.md sections 2, 7 and 9):
+Conventions (docs/model.md, "Cylindrical partition" and "Outputs"):
 - LiDAR frame as nuScenes LIDAR_TOP: x right, y forward, z up, sensor at the origin
   `sensor_height` (1.84 m, the nuScenes calibration) above the road, so the road is at z = -1.84.
   The street runs roughly along +y; the ego vehicle drives in one of its forward lanes.
@@ -45,7 +45,7 @@ DRIVEABLE_SURFACE, OTHER_FLAT, SIDEWALK, TERRAIN, MANMADE, VEGETATION = range(11
 #: Elevation of the lowest and highest beam of the HDL-32E that nuScenes uses (degrees).
 BEAM_ELEVATION_RANGE_DEG = (-30.67, 10.67)
 SENSOR_HEIGHT = 1.84
-#: The OpenOccupancy grid (SPEC.md section 7): 0.2 m voxels, indexed [x, y, z].
+#: The OpenOccupancy grid: 0.2 m voxels, indexed [x, y, z] (docs/model.md, "Outputs").
 OCC_SIZE = (512, 512, 40)
 OCC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 

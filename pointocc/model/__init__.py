@@ -11,7 +11,7 @@ from .pointocc import (
     occupancy_labels,
     projector_inputs,
     save_checkpoint,
-    upsample_slabs,
+    trilinear_slabs,
 )
 from .projector import Projector, group_max
 from .swin import Swin, WeightsError, convert_imagenet_swin, load_imagenet_swin
@@ -33,6 +33,6 @@ __all__ = [
     "occupancy_labels",
     "projector_inputs",
     "save_checkpoint",
-    "upsample_slabs",
+    "trilinear_slabs",
     "upsample_tpv",
 ]

@@ -1,11 +1,15 @@
 """The TPV head: sample the three planes at each query, sum, and decode to class logits.
 
 Per frame, each TPV plane is upsampled x2 (bilinear, align_corners=False) to the partition
-(`upsample_tpv`, part of the backbone graph). Per query chunk, a query at continuous cell
-coordinates (q_rho, q_phi, q_z) samples
-HW at (rho, phi), WD at (phi, z) and DH at (z, rho) with bilinear grid_sample, border padding,
-align_corners=False; the three features are summed and decoded (`sample` + `decode`). Plane pixel
-[i, j] is sampled exactly at the query (i + 0.5, j + 0.5) of its two axes.
+(`upsample_tpv`). Per query chunk, a query at continuous cell coordinates (q_rho, q_phi, q_z)
+samples HW at (rho, phi), WD at (phi, z) and DH at (z, rho) with bilinear grid_sample, border
+padding, align_corners=False; the three features are summed and decoded (`sample` + `decode`).
+Plane pixel [i, j] is sampled exactly at the query (i + 0.5, j + 0.5) of its two axes.
+
+This is the faithful module (trained, and the reference of parity checks). The head and
+grid_head graphs are exported from its exact rewrites in `pointocc.model.deploy.head` (taps
+instead of upsampling and grid_sample, the last two Linears folded), and its first Linear runs
+in the backbone graph (`pointocc.model.deploy.encoder`); see docs/graphs.md, "Heads".
 
 State-dict names follow the original `tpv_aggregator` (decoder.{0,2}, classifier).
 """
@@ -32,7 +36,8 @@ def upsample_tpv(
 
 
 class TPVHead(nn.Module):
-    """Queries -> logits on TPV planes already upsampled to the partition (the head.onnx graph)."""
+    """Queries -> logits on TPV planes already upsampled to the partition (faithful; deployed
+    as `deploy.head.PointHead` and `deploy.head.GridHead`)."""
 
     def __init__(self, config: PointOccConfig):
         super().__init__()

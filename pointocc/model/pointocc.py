@@ -1,21 +1,24 @@
 """PointOcc: projector -> shared Swin-T + FPN on each plane -> TPV head.
 
-The faithful model is three modules (trained, and the reference of every parity check):
+The faithful model is three stages (trained, and the reference of every parity check):
     projector  Projector   (features, slots)        -> hw (1, C, rho, phi), wd (1, C, phi, z),
                                                        dh (1, C, z, rho)
     backbone   TPVEncoder  (hw, wd, dh)             -> the TPV planes, upsampled x2 to the
                                                        partition: (1, F, rho, phi), ...
     head       TPVHead     (hw, wd, dh, queries)    -> logits (Q, num_classes)
-The deployment graphs are exported from their exact rewrites (`deploy`, `PointOcc.graphs`),
-which share or derive from these modules' weights. Top-level
+None of them is exported: the ONNX graphs are exported from their exact rewrites in
+`pointocc.model.deploy`, which `PointOcc.graphs` builds from one copy of these modules' weights
+(docs/graphs.md). Top-level
 attribute names are the original's (lidar_tokenizer, lidar_backbone, lidar_neck, tpv_aggregator), so
 its checkpoints load with strict=True.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import tempfile
+import warnings
 from collections.abc import Iterator, Mapping
 
 import numpy as np
@@ -42,8 +45,9 @@ class CheckpointError(ValueError):
 
 
 class TPVEncoder(nn.Module):
-    """The backbone graph: each plane through the same Swin-T and FPN, separately at its own size,
-    then upsampled x2 to the partition (per-frame work the head must not repeat per chunk)."""
+    """The faithful backbone stage: each plane through the same Swin-T and FPN, separately at its
+    own size, then upsampled x2 to the partition (per-frame work the head must not repeat per
+    chunk). The backbone graph is exported from its rewrite `deploy.encoder.DeployEncoder`."""
 
     def __init__(self, config: PointOccConfig, backbone: Swin, neck: FPN):
         super().__init__()
@@ -70,12 +74,16 @@ class PointOcc(nn.Module):
         self.tpv_aggregator = TPVHead(config)
 
     def graphs(self, pointwise: str = "conv") -> dict[str, nn.Module]:
-        """The deployment graphs' modules (`deploy`), built from this model's current weights;
-        `pointwise` is how the backbone runs its Swin FFNs (`deploy.POINTWISE`)."""
-        head = self.tpv_aggregator
-        backbone = DeployEncoder(self.config, self.lidar_backbone, self.lidar_neck, head, pointwise)
+        """The deployment graphs' modules (`deploy`), all built from one copy of this model's
+        current weights, so training the model afterwards changes none of them; `pointwise` is
+        how the backbone runs its Swin FFNs (`deploy.POINTWISE`)."""
+        snapshot = copy.deepcopy(self).eval()
+        head = snapshot.tpv_aggregator
+        backbone = DeployEncoder(
+            self.config, snapshot.lidar_backbone, snapshot.lidar_neck, head, pointwise
+        )
         out = {
-            "projector": DeployProjector(self.lidar_tokenizer),
+            "projector": DeployProjector(snapshot.lidar_tokenizer),
             "backbone": backbone,
             "head": PointHead(head),
         }
@@ -90,11 +98,11 @@ class PointOcc(nn.Module):
         return self.lidar_tokenizer(features, *slots)
 
     def encode(self, hw: Tensor, wd: Tensor, dh: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Planes -> TPV planes upsampled to the partition (the backbone graph)."""
+        """Planes -> TPV planes upsampled to the partition (the faithful backbone stage)."""
         return TPVEncoder(self.config, self.lidar_backbone, self.lidar_neck)(hw, wd, dh)
 
     def head(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
-        """Upsampled TPV planes + queries (Q, 3) -> logits (Q, num_classes) (the head graph)."""
+        """Upsampled TPV planes + queries (Q, 3) -> logits (Q, num_classes) (the faithful head)."""
         return self.tpv_aggregator(hw, wd, dh, queries)
 
     # -- whole-frame helpers -------------------------------------------------------------------
@@ -152,9 +160,41 @@ class PointOcc(nn.Module):
             ) from None
 
 
+def read_payload(path: str | os.PathLike) -> dict:
+    """torch.load a checkpoint with weights_only=True (a pickle cannot run code), or raise a
+    CheckpointError saying what the file is not; never suggests unsafe loading."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise CheckpointError(f"{path} is a directory; pass a checkpoint file (.pth)")
+    if not os.path.isfile(path):
+        raise CheckpointError(f"no checkpoint file at {path}")
+    if os.path.getsize(path) == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes): not a pointocc checkpoint")
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "Detected pickle protocol", UserWarning)
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # UnpicklingError, EOFError, RuntimeError (zip), ValueError ...
+        text = str(err)
+        if "Unsupported global" in text or "GLOBAL" in text:
+            why = "it holds Python objects beyond tensors and plain containers, never loaded"
+        else:
+            why = "its bytes are not a torch checkpoint (damaged, truncated or another file)"
+        raise CheckpointError(
+            f"{path} is not a pointocc checkpoint: {why}. Pass a .pth written by "
+            "`pointocc train` or by the original PointOcc code"
+        ) from None
+    if not isinstance(payload, Mapping):
+        raise CheckpointError(
+            f"{path} is not a pointocc checkpoint: it holds a {type(payload).__name__}, "
+            "expected a state dict or {'state_dict': ...}"
+        )
+    return dict(payload)
+
+
 def _read_state(source: str | Mapping[str, Tensor]) -> dict[str, Tensor]:
     if isinstance(source, (str, os.PathLike)):
-        source = torch.load(source, map_location="cpu", weights_only=True)
+        source = read_payload(source)
     if "state_dict" in source and isinstance(source["state_dict"], Mapping):
         source = source["state_dict"]
     state = dict(source)
@@ -180,7 +220,7 @@ def save_checkpoint(model: PointOcc, path: str, **extra) -> None:
 def load_checkpoint(path: str, config: PointOccConfig | None = None) -> PointOcc:
     """Build a model from a checkpoint of this toolkit (config inside) or of the original code
     (pass its config)."""
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    payload = read_payload(path)
     if config is None:
         if "config" not in payload:
             raise CheckpointError(
@@ -207,7 +247,7 @@ def projector_inputs(prepared: PreparedPoints, device: torch.device | str = "cpu
 # -- occupancy output ------------------------------------------------------------------------
 
 
-def upsample_slabs(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Iterator[tuple[int, Tensor]]:
+def trilinear_slabs(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Iterator[tuple[int, Tensor]]:
     """Trilinear upsampling (align_corners=False) of (K, X, Y, Z) logits, slab by slab along x.
 
     Each slab of `slab` coarse x-planes is interpolated with one plane of halo on each side and
@@ -236,6 +276,6 @@ def occupancy_labels(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Tensor:
     """Coarse logits (K, X, Y, Z) -> uint8 labels (ratio X, ratio Y, ratio Z), streamed."""
     k, nx, ny, nz = coarse.shape
     out = torch.empty(ratio * nx, ratio * ny, ratio * nz, dtype=torch.uint8)
-    for x0, fine in upsample_slabs(coarse, ratio, slab):
+    for x0, fine in trilinear_slabs(coarse, ratio, slab):
         out[x0 : x0 + fine.shape[1]] = fine.argmax(0).to(torch.uint8).cpu()
     return out

@@ -11,8 +11,10 @@ voxel max followed by its sparse max-pool, including that pool's floor: spconv's
 (`config.POOLING`). The plane MLP runs on occupied cells only; every empty cell's input is all
 zeros, so its output is the one vector mlp(0), broadcast.
 
-This is the faithful module (trained, and the reference of parity checks); the projector graph
-that ships is its exact rewrite `deploy.DeployProjector`, which shares these weights.
+This is the faithful module (trained, and the reference of parity checks). The projector graph
+is exported from its exact rewrite `deploy.projector.DeployProjector` (pooling by a tree of
+gathers, the same batch statistics without slicing; docs/graphs.md, "Projector"), built from a
+copy of these weights.
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ def group_max(features: Tensor, point_slot: Tensor, num_cells: int, groups: int)
 
 class Projector(nn.Module):
     """Point MLP + spatial group pooling + per-plane MLPs (faithful; deployed as
-    `deploy.DeployProjector`)."""
+    `deploy.projector.DeployProjector`)."""
 
     def __init__(self, config: PointOccConfig):
         super().__init__()

@@ -9,8 +9,9 @@ Differences from image Swin, all from the original:
 - patch merging gathers 2x2 neighbourhoods in nn.Unfold order (channel c * 4 + kh * 2 + kw);
 - stages 1..3 are output before their downsampling, through norm1..norm3.
 
-State-dict names mirror the original `lidar_backbone` (SPEC 11). ImageNet weights in the
-Microsoft/timm layout load through `load_imagenet_swin` at the bottom of this file.
+State-dict names mirror the original `lidar_backbone` (docs/model.md, "State-dict names").
+ImageNet weights in the Microsoft/timm layout load through `load_imagenet_swin` at the bottom of
+this file. The backbone graph runs a rewritten copy of this module (`deploy.swin.deploy_swin`).
 """
 
 from __future__ import annotations

@@ -1,0 +1,115 @@
+"""The head and grid_head graphs' modules: exact rewrites of `pointocc.model.head.TPVHead`.
+
+What changes against the faithful head (docs/graphs.md, "Heads"):
+- x2 upsampling then border sampling compose into at most 3 taps of the neck's rows per axis
+  (`pointocc_runtime.sampling`, float64 tables): a query reads 3 x 3 rows of each plane with a
+  Gather and a weighted sum (`tap_sum`). The first Linear already ran in the backbone graph
+  (`deploy.encoder.DeployEncoder`).
+- No activation separates the decoder's second Linear from the classifier: they fold into one
+  hidden -> classes Linear (`FoldedDecoder`, folded in float64).
+- Softplus is written relu(x) - log(sigmoid(|x|)), which lowers to vectorised onnxruntime
+  kernels; beyond torch's threshold 20 the two differ by under 2e-9.
+- For the fixed occupancy grid (`GridHead`) the queries are separable: a column reads HW once
+  (9 taps) for all its heights and the per-frame grid table with 2 + 2 taps.
+
+Proved by tests/test_deploy.py: `test_axis_taps_compose_upsampling_and_border_sampling`,
+`test_grid_tables_are_separable_and_match_the_query_grid`,
+`test_erf_gelu_and_softplus_match_torch` and `test_deployed_heads_equal_the_faithful_head`.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pointocc_runtime.config import PointOccConfig
+
+from ..head import TPVHead
+
+
+def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
+    """Weighted sum of gathered rows: rows (R, ...), index / weight (Q, T) -> (Q, ...), as one
+    batched (1 x T) @ (T x row) product per query (no elementwise pass over the gathered taps)."""
+    gathered = rows[index].flatten(2)  # (Q, T, row)
+    out = weight.unsqueeze(1) @ gathered  # (Q, 1, row)
+    return out.reshape(index.shape[0], *rows.shape[1:])
+
+
+def softplus(x: Tensor) -> Tensor:
+    """log(1 + exp(x)), stable for all x."""
+    return torch.relu(x) - torch.log(torch.sigmoid(x.abs()))
+
+
+class FoldedDecoder(nn.Module):
+    """softplus(h) -> logits, the decoder's second Linear and the classifier folded into one."""
+
+    def __init__(self, head: TPVHead):
+        super().__init__()
+        lin2, cls = head.decoder[2], head.classifier
+        w2, b2 = lin2.weight.detach().double(), lin2.bias.detach().double()
+        wc, bc = cls.weight.detach().double(), cls.bias.detach().double()
+        self.register_buffer("weight", (wc @ w2).float())  # (classes, hidden)
+        self.register_buffer("bias", (wc @ b2 + bc).float())  # (classes,)
+
+    def forward(self, h: Tensor) -> Tensor:
+        """(..., hidden) pre-activations -> (..., classes) logits."""
+        return F.linear(softplus(h), self.weight, self.bias)
+
+
+class PointHead(nn.Module):
+    """The head graph: logits at arbitrary queries from their sampling tables."""
+
+    def __init__(self, head: TPVHead):
+        super().__init__()
+        self.decode = FoldedDecoder(head)
+
+    def forward(
+        self,
+        tpv_hw: Tensor,
+        tpv_wd: Tensor,
+        tpv_dh: Tensor,
+        hw_index: Tensor,
+        hw_weight: Tensor,
+        wd_index: Tensor,
+        wd_weight: Tensor,
+        dh_index: Tensor,
+        dh_weight: Tensor,
+    ) -> Tensor:
+        """TPV rows (R_p, hidden) + per-query taps (Q, T_p) -> logits (Q, classes)."""
+        h = tap_sum(tpv_hw, hw_index, hw_weight)
+        h = h + tap_sum(tpv_wd, wd_index, wd_weight)
+        h = h + tap_sum(tpv_dh, dh_index, dh_weight)  # (Q, hidden)
+        return self.decode(h)
+
+
+class GridHead(nn.Module):
+    """The grid_head graph: logits of whole columns of the coarse occupancy grid.
+
+    The column tables are inputs (`pointocc_runtime.sampling.grid_tables`, computed once per
+    model by the runtime); WD and DH come already at the grid's heights (`DeployEncoder`), so a
+    column reads 2 + 2 rows of (Z * hidden) from the grid table, and HW once (9 taps).
+    """
+
+    def __init__(self, config: PointOccConfig, head: TPVHead):
+        super().__init__()
+        self.config = config
+        self.decode = FoldedDecoder(head)
+
+    def forward(
+        self,
+        tpv_hw: Tensor,
+        grid_table: Tensor,
+        hw_index: Tensor,
+        hw_weight: Tensor,
+        side_index: Tensor,
+        side_weight: Tensor,
+    ) -> Tensor:
+        """HW rows + the per-frame grid table + taps of G columns -> logits (G, Z, classes)."""
+        g, hidden = hw_index.shape[0], tpv_hw.shape[1]
+        side = tap_sum(grid_table, side_index, side_weight)  # (G, Z * hidden)
+        h = side.reshape(g, -1, hidden) + tap_sum(tpv_hw, hw_index, hw_weight).unsqueeze(1)
+        return self.decode(h)  # (G, Z, classes)
+
+
+__all__ = ["FoldedDecoder", "GridHead", "PointHead", "softplus", "tap_sum"]

@@ -1,0 +1,116 @@
+"""The projector graph's module: an exact rewrite of `pointocc.model.projector.Projector`.
+
+What changes against the faithful projector (docs/graphs.md, "Projector"):
+- Pooling into (occupied cell, group) slots is a tree of duplicate-free gathers and maxima
+  (`pointocc_runtime.pooling`) instead of a scatter-max: max is associative, so the maxima are
+  bitwise the faithful ones, on every onnxruntime thread count.
+- The point MLP (`DeployPointMLP`) takes the same two-level batch statistics as
+  `projector.BatchStatNorm` without slicing: the points are padded to whole blocks of
+  STAT_BLOCK rows with copies of the first one, kept out of every sum by a 0/1 mask in a batched
+  product; a Linear followed by batch normalisation outputs centred rows directly (its bias
+  becomes -mean(input) @ W^T), and the normalisation is one BatchNormalization with mean 0.
+- The plane MLPs and the empty-cell constant are the faithful module's own (`dense_plane`).
+
+Proved by tests/test_deploy.py: `test_pool_tree_equals_scatter_max_bitwise`,
+`test_deployed_point_mlp_keeps_the_batch_statistics` and
+`test_deployed_projector_equals_the_faithful_one`; against the original's spconv operator by
+tests/spconv_crosscheck.py.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pointocc_runtime.config import PLANES
+
+from ..projector import STAT_BLOCK, BatchStatNorm, Projector
+
+
+def padded_sum(x: Tensor, mask: Tensor) -> Tensor:
+    """Column sums of the real rows of x (N + pad, C), N + pad a multiple of STAT_BLOCK, with
+    mask (blocks, 1, STAT_BLOCK) 1 on real rows and 0 on the padding: the two-level sums of
+    `projector.batch_mean` (block sums as one batched (1 x block) @ (block x C) product, then
+    their sum), the padding multiplied by zero."""
+    blocks = mask @ x.reshape(mask.shape[0], STAT_BLOCK, x.shape[1])  # (blocks, 1, C)
+    return blocks.sum(0)[0]  # (C,)
+
+
+class DeployPointMLP(nn.Module):
+    """The faithful point MLP (`projector.point_mlp`) with the same batch statistics, computed
+    without slicing: every BatchStatNorm becomes a BatchNormalization with the sweep's
+    statistics, and a Linear before one outputs centred rows.
+
+    The input is padded to a multiple of STAT_BLOCK rows with copies of the first point (finite
+    at every layer), which a 0/1 mask keeps out of every sum.
+    """
+
+    def __init__(self, mlp: nn.Sequential):
+        super().__init__()
+        self.layers = nn.ModuleList(mlp)
+        # (layer, the BatchStatNorm right after it or None), a norm merged into its Linear
+        layers, self.steps = list(mlp), []
+        for i, layer in enumerate(layers):
+            after = layers[i + 1] if i + 1 < len(layers) else None
+            if isinstance(layer, BatchStatNorm) and self.steps and self.steps[-1][1] is layer:
+                continue
+            merged = isinstance(layer, nn.Linear) and isinstance(after, BatchStatNorm)
+            self.steps.append((layer, after if merged else None))
+
+    @staticmethod
+    def _normalise(centred: Tensor, norm: BatchStatNorm, n: int, mask: Tensor) -> Tensor:
+        var = padded_sum(centred * centred, mask) / n  # (C,) biased, as the faithful one
+        zero = torch.zeros_like(var)
+        return F.batch_norm(centred, zero, var, norm.weight, norm.bias, False, 0.0, norm.eps)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(N, F) -> (N + pad, C), N >= 2; rows from N on are the padding (row 0's copies),
+        which the pooling never reads."""
+        n = features.shape[0]
+        pad = (STAT_BLOCK - n % STAT_BLOCK) % STAT_BLOCK
+        x = torch.cat([features, features[:1].expand(pad, features.shape[1])])  # (N + pad, F)
+        mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
+        for layer, norm in self.steps:
+            if isinstance(layer, BatchStatNorm):
+                mean = padded_sum(x, mask) / n
+                x = self._normalise(x - mean, layer, n, mask)
+            elif norm is not None:
+                mean = padded_sum(x, mask) / n  # (C_in,) mean of the Linear's input
+                centred = F.linear(x, layer.weight, -(mean @ layer.weight.t()))  # y - mean(y)
+                x = self._normalise(centred, norm, n, mask)
+            else:
+                x = layer(x)
+        return x
+
+
+class DeployProjector(nn.Module):
+    """The projector graph: the faithful projector's MLPs around tree pooling."""
+
+    def __init__(self, projector: Projector):
+        super().__init__()
+        self.config = projector.config
+        self.projector = projector
+        self.point_mlp = DeployPointMLP(projector.point_mlp)
+
+    def forward(self, features: Tensor, *planes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Features (N, 10) + per plane: POOL_DEPTH tree levels (T_l, ARITY), rows (M, K),
+        cells (M,) -> hw (1, C, rho, phi), wd (1, C, phi, z), dh (1, C, z, rho)."""
+        # spconv's floor, max(0, max_i f_i) = max_i max(0, f_i), once on the points for all three
+        # planes: onnxruntime fuses it into the point MLP's last MatMul.
+        f = torch.relu(self.point_mlp(features))  # (N, C)
+        per_plane = len(planes) // len(PLANES)
+        out = []
+        for i, p in enumerate(PLANES):
+            *levels, rows, cells = planes[i * per_plane : (i + 1) * per_plane]
+            x, pooled = f, []
+            for level in levels:
+                x = x[level].amax(1)  # (T_l, C)
+                pooled.append(x)
+            table = torch.cat(pooled + [f.new_zeros(1, f.shape[1])])  # (sum T_l + 1, C)
+            grouped = table[rows].flatten(1)  # (M, K * C), group-major, >= 0
+            out.append(self.projector.dense_plane(p, grouped, cells))
+        return tuple(out)
+
+
+__all__ = ["DeployPointMLP", "DeployProjector", "padded_sum"]
