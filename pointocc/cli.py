@@ -157,14 +157,17 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         )
     points = _load_points(args)
     extra = {}
-    if task == "seg":
-        labels, logits = pipeline.segment(points, return_logits=True)
-        if args.logits:
-            extra["logits"] = logits
-    else:
-        labels, coarse = pipeline.occupancy(points, return_coarse=True)
-        if args.logits:
-            extra["coarse_logits"] = coarse
+    with _progress(args, "infer") as bar:
+        pipeline.on_stage = lambda stage: bar.update(1, stage)
+        if task == "seg":
+            labels, logits = pipeline.segment(points, return_logits=True)
+            if args.logits:
+                extra["logits"] = logits
+        else:
+            labels, coarse = pipeline.occupancy(points, return_coarse=True)
+            if args.logits:
+                extra["coarse_logits"] = coarse
+        pipeline.on_stage = None
     save_labels(args.out, labels, **extra)
     timings = dict(pipeline.timings)
     doc = {
@@ -355,16 +358,22 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     pipeline = _pipeline(args)
     seg = pipeline.config.task == "seg"
 
+    bar = _progress(args, "stream")
+
     def write(frame) -> None:
+        bar.update(1, frame.name)
+        if out is None:
+            return
         if seg:  # the key sweep's points, the lidarseg submission format
             save_labels(out / f"{frame.name}.bin", frame.labels[: frame.num_key_points])
         else:
             save_labels(out / f"{frame.name}.npy", frame.labels)
 
-    report = pipeline.stream(
-        _stream_sweeps(args), sweeps_per_frame=args.sweeps, max_gap_s=args.max_gap,
-        overlap=not args.sequential, warmup=args.warmup, on_frame=write if out else None,
-    )  # fmt: skip
+    with bar:
+        report = pipeline.stream(
+            _stream_sweeps(args), sweeps_per_frame=args.sweeps, max_gap_s=args.max_gap,
+            overlap=not args.sequential, warmup=args.warmup, on_frame=write,
+        )  # fmt: skip
     if args.json:
         doc = {"sequence": args.sequence, **report.as_dict(), "runtime": pipeline.describe()}
         print(json.dumps(doc, indent=2))

@@ -9,6 +9,7 @@ pipeline.timings                             # ms per stage of the last call
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -139,6 +140,8 @@ class Pipeline:
         self.drop_invalid = bool(drop_invalid)
         self.dropped = 0
         self.timings: dict[str, float] = {}
+        #: Called with each stage's name as it starts (a progress display), or None.
+        self.on_stage: Callable[[str], None] | None = None
         self._grid: GridTables | None = None
 
     @classmethod
@@ -178,6 +181,8 @@ class Pipeline:
     # -- stages --------------------------------------------------------------------------------
 
     def _timed(self, stage: str, fn):
+        if self.on_stage is not None:
+            self.on_stage(stage)
         t0 = time.perf_counter()
         out = fn()
         self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3

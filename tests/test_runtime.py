@@ -196,3 +196,14 @@ def test_label_files_are_written_atomically_in_each_format(tmp_path):
     with pytest.raises(ValueError, match="use a .bin, .npy or .npz"):
         save_labels(tmp_path / "s.txt", labels)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.npz"]
+
+
+def test_on_stage_reports_every_stage_as_it_starts(exported):
+    """The progress hook sees the stages in the order they run, each before its time is taken."""
+    pipeline = Pipeline.from_dir(exported("nano-occ")[0])
+    seen: list[tuple[str, tuple[str, ...]]] = []
+    pipeline.on_stage = lambda stage: seen.append((stage, tuple(pipeline.timings)))
+    pipeline.occupancy(toy_sweep(3000, seed=2))
+    order = list(dict.fromkeys(stage for stage, _ in seen))
+    assert order == ["preprocess", "projector", "backbone", "head", "upsample"]
+    assert ("upsample", ("preprocess", "projector", "backbone", "head")) in seen
