@@ -138,7 +138,7 @@ def graph_examples(
     with torch.no_grad():
         planes = list(graphs["projector"](*proj_in))
         tpv = list(graphs["backbone"](*planes))  # tpv_hw, tpv_wd, tpv_dh[, grid_table]
-    n = chunk if static_head else min(chunk, 4096)
+    n = chunk if static_head else min(chunk, DEFAULT_CHUNK)
     queries = prepared.queries[:n]
     tables = point_tables(queries, config)
     examples = {
@@ -147,7 +147,7 @@ def graph_examples(
         "head": tpv[:3] + tensors(padded(tables, n) if static_head else tables),
     }
     if config.task == "occ":
-        g = grid_chunk if static_head else min(grid_chunk, 256)
+        g = grid_chunk if static_head else min(grid_chunk, DEFAULT_GRID_CHUNK)
         columns = {k: v[:g] for k, v in grid_tables(config).columns.items()}
         examples["grid_head"] = [tpv[0], *tpv[3:]] + tensors(columns)
     return examples

@@ -215,27 +215,34 @@ class Pipeline:
         """The backbone outputs a head graph takes."""
         return {n: tpv[n] for n in self.model.contracts[graph].input_names if n in tpv}
 
-    def query(self, tpv: dict[str, np.ndarray], queries: np.ndarray, chunk: int | None = None):
-        """Logits (Q, classes) for queries (Q, 3) in cell units, chunk by chunk.
-
-        With a static head every call takes exactly its fixed Q: the last chunk is padded (with
-        copies of its first query) and the padding's logits are dropped.
-        """
-        head = self.sessions["head"]
-        fixed = self._fixed("head")
-        step = fixed or chunk or self.model.query_chunk
-        feed = self._feed("head", tpv)
-        out = np.empty((queries.shape[0], self.config.num_classes), np.float32)
+    def _chunked(self, graph: str, tpv, tables_of, total: int, out: np.ndarray, chunk):
+        """Run a head graph over `total` rows, `tables_of(a, b)` giving the sampling tables of
+        rows a..b, into `out`. A static head takes exactly its fixed count per call: the last
+        chunk is padded (with copies of its first row) and the padding's outputs are dropped."""
+        session = self.sessions[graph]
+        fixed = self._fixed(graph)
+        step = fixed or chunk
+        feed = self._feed(graph, tpv)
 
         def run_all():
-            for a in range(0, queries.shape[0], step):
-                tables = point_tables(queries[a : a + step], self.config)
+            for a in range(0, total, step):
+                tables = tables_of(a, min(a + step, total))
                 n = len(tables["hw_index"])
                 feed.update(padded(tables, fixed) if fixed else tables)
-                out[a : a + n] = head.run(feed)[0][:n]
+                out[a : a + n] = session.run(feed)[0][:n]
             return out
 
         return self._timed("head", run_all)
+
+    def query(self, tpv: dict[str, np.ndarray], queries: np.ndarray, chunk: int | None = None):
+        """Logits (Q, classes) for queries (Q, 3) in cell units, chunk by chunk."""
+        out = np.empty((queries.shape[0], self.config.num_classes), np.float32)
+
+        def tables(a: int, b: int) -> dict[str, np.ndarray]:
+            return point_tables(queries[a:b], self.config)
+
+        step = chunk or self.model.query_chunk
+        return self._chunked("head", tpv, tables, queries.shape[0], out, step)
 
     @property
     def grid(self) -> GridTables:
@@ -248,24 +255,15 @@ class Pipeline:
         """Coarse occupancy logits (classes, X, Y, Z) from the grid head, column chunk by chunk."""
         if "grid_head" not in self.sessions:
             raise ValueError(f"{self.model.path} has no grid_head graph (a segmentation model)")
-        head = self.sessions["grid_head"]
-        fixed = self._fixed("grid_head")
-        step = fixed or chunk or self.model.grid_chunk
         columns = self.grid.columns
         total = self.grid.num_columns
         nz, k = self.config.occ_coarse_size[2], self.config.num_classes
-        feed = self._feed("grid_head", tpv)
         out = np.empty((total, nz, k), np.float32)
 
-        def run_all():
-            for a in range(0, total, step):
-                tables = {name: v[a : a + step] for name, v in columns.items()}
-                n = len(tables["hw_index"])
-                feed.update(padded(tables, fixed) if fixed else tables)
-                out[a : a + n] = head.run(feed)[0][:n]
-            return out
+        def tables(a: int, b: int) -> dict[str, np.ndarray]:
+            return {name: v[a:b] for name, v in columns.items()}
 
-        self._timed("head", run_all)
+        self._chunked("grid_head", tpv, tables, total, out, chunk or self.model.grid_chunk)
         # (classes, X, Y, Z) as a view: the memory stays channel-last, as the upsampling wants it
         return out.reshape(*self.config.occ_coarse_size, k).transpose(3, 0, 1, 2)
 
