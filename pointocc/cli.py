@@ -590,7 +590,11 @@ def build_parser() -> argparse.ArgumentParser:
     length.add_argument("--epochs", type=int, help="passes over the source")
     p.add_argument("--batch", type=int, default=1, help="frames per step per process")
     p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
-    p.add_argument("--warmup", type=int, default=500, help="linear warm-up iterations")
+    p.add_argument(
+        "--warmup", type=int, default=None,
+        help="linear warm-up iterations (default: the paper's share of the run, 500 x iterations "
+        "/ 84,408: 500 for the paper's 24 nuScenes epochs at batch 8, 12 for 2,000 iterations)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of weights, data order, augmentation")
     p.add_argument("--imagenet", default=None, help="local ImageNet Swin-T weights file")
     p.add_argument("--resume", default=None, help="checkpoint to continue from (e.g. OUT/last.pt)")

@@ -1,7 +1,8 @@
 """`pointocc train`: the paper's recipe, on one process or many (torchrun).
 
 Recipe (docs/model.md, "Training recipe"): AdamW (lr 2e-4, weight decay 0.01 on all parameters),
-linear warm-up from 1e-5 over 500 iterations, cosine decay to 1e-6, gradient-norm clipping at 35,
+linear warm-up from 1e-5 over 500 iterations (the paper's 0.59% of its run; scaled to a run's
+length when not given), cosine decay to 1e-6, gradient-norm clipping at 35,
 mixed precision where the device supports it. Occupancy: CE + Lovasz + sem_scal + geo_scal on the
 coarse grid against 2x2x2-reduced labels. Segmentation: Lovasz on point logits + CE on
 occupied-voxel logits, with the paper's augmentation.
@@ -50,17 +51,29 @@ from .metrics import format_table, save_json
 from .model import PointOcc, load_imagenet_swin, projector_inputs, save_checkpoint
 from .model.pointocc import read_payload
 
+#: The paper's run: 24 epochs of the 28,130 nuScenes training samples at a global batch of 8 (one
+#: frame on each of 8 GPUs), 3,517 steps per epoch, with 500 warm-up iterations, 0.59% of it.
+PAPER_TOTAL_ITERS = 24 * math.ceil(28_130 / 8)
+PAPER_WARMUP_ITERS = 500
+
+
+def scaled_warmup(total: int) -> int:
+    """The paper's warm-up share of a run of `total` iterations: 500 for the paper's own length,
+    never more than 500, e.g. 12 for a 2,000-iteration run (and 0 under 85)."""
+    return min(PAPER_WARMUP_ITERS, round(PAPER_WARMUP_ITERS * total / PAPER_TOTAL_ITERS))
+
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """Optimisation settings; defaults are the paper's recipe."""
+    """Optimisation settings; defaults are the paper's recipe (the warm-up scaled to the run's
+    length when not given: `scaled_warmup`)."""
 
     iters: int | None = None
     epochs: int | None = None
     batch: int = 1
     lr: float = 2e-4
     weight_decay: float = 0.01
-    warmup_iters: int = 500
+    warmup_iters: int | None = None  # None: `scaled_warmup(total)`
     warmup_start_lr: float = 1e-5
     min_lr: float = 1e-6
     grad_clip: float = 35.0
@@ -75,10 +88,15 @@ class TrainSettings:
             raise ValueError("give exactly one of --iters and --epochs")
         return self.iters if self.iters is not None else self.epochs * steps_per_epoch
 
+    def warmup(self, total: int) -> int:
+        """Warm-up iterations of a run of `total` (never all of it)."""
+        warm = scaled_warmup(total) if self.warmup_iters is None else self.warmup_iters
+        return min(warm, max(total - 1, 0))
+
 
 def learning_rate(step: int, total: int, s: TrainSettings) -> float:
     """Linear warm-up from warmup_start_lr to lr, then cosine to min_lr at `total`."""
-    warm = min(s.warmup_iters, max(total - 1, 0))
+    warm = s.warmup(total)
     if step < warm:
         return s.warmup_start_lr + (s.lr - s.warmup_start_lr) * step / warm
     progress = (step - warm) / max(total - warm, 1)

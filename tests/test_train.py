@@ -215,3 +215,19 @@ def test_bad_sources_are_refused_with_the_expected_forms(tmp_path):
         open_source(f"folder:{tmp_path}", config)
     with pytest.raises(SourceError, match="segmentation config"):
         open_source(f"folder:{tmp_path}", get_config("nano-occ"))
+
+
+def test_the_default_warm_up_is_the_papers_share_of_the_run():
+    """500 iterations of the paper's 84,408 (24 epochs x 3,517 steps at batch 8): the paper's
+    length keeps 500, a short run warms up for the same fraction instead of most of itself."""
+    from pointocc.train import PAPER_TOTAL_ITERS, scaled_warmup
+
+    assert PAPER_TOTAL_ITERS == 84_408
+    assert scaled_warmup(PAPER_TOTAL_ITERS) == 500
+    assert scaled_warmup(10 * PAPER_TOTAL_ITERS) == 500  # never longer than the paper's
+    assert scaled_warmup(2000) == 12 and scaled_warmup(80) == 0
+    s = TrainSettings(iters=2000)
+    assert s.warmup(2000) == 12
+    assert learning_rate(0, 2000, s) == pytest.approx(1e-5)
+    assert learning_rate(12, 2000, s) == pytest.approx(2e-4)  # the peak after 12, not 500
+    assert TrainSettings(iters=2000, warmup_iters=500).warmup(2000) == 500  # given: kept
