@@ -1,0 +1,85 @@
+"""Can the training stack fit one frame? Train a preset on a single frame and evaluate on it.
+
+    python benchmarks/overfit.py --config nano-seg \
+        --data "folder:../shared/data/nuscenes_seq:frame00_points.bin"
+    python benchmarks/overfit.py --config nano-occ --data synthetic:1 --iters 400
+
+Prints the frame's mIoU every `--every` iterations and the wall time, and exits 0 when the last
+mIoU reaches `--target` (a percentage). The frame is repeated `--every` times per epoch, so
+the trainer's end-of-epoch evaluation runs every `--every` iterations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+
+from pointocc.data.sources import open_source
+from pointocc.train import Trainer, TrainSettings
+from pointocc_runtime.config import get_config
+
+
+class Repeated(Sequence):
+    """Frame 0 of a source, `times` times."""
+
+    def __init__(self, source: Sequence, times: int):
+        self.frame, self.times = source[0], times
+
+    def __len__(self) -> int:
+        return self.times
+
+    def __getitem__(self, i: int):
+        if not 0 <= i < self.times:
+            raise IndexError(i)
+        return self.frame
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="nano-seg")
+    p.add_argument("--data", required=True, help="a data source; its frame 0 is fitted")
+    p.add_argument("--iters", type=int, default=300)
+    p.add_argument("--every", type=int, default=50, help="iterations between evaluations")
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--augment", action="store_true", help="keep the segmentation augmentation")
+    p.add_argument("--target", type=float, default=90.0, help="mIoU %% to reach")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+
+    config = get_config(args.config)
+    frame_source = open_source(args.data, config, "train")
+    train = Repeated(frame_source, args.every)
+    settings = TrainSettings(
+        iters=args.iters, lr=args.lr, warmup_iters=args.warmup, seed=args.seed,
+        augment=args.augment, log_every=args.every,
+    )  # fmt: skip
+    curve = []
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as out:
+        val = Repeated(frame_source, 1)
+        trainer = Trainer(config, train, out, settings, val, log=lambda s: None)
+        trainer.fit()
+        for doc in trainer.history:
+            miou = 100 * (doc["miou"] or 0.0)
+            curve.append({"iter": doc["iter"], "miou": miou, "s": time.perf_counter() - t0})
+            if not args.json:
+                print(f"iter {doc['iter']:5d}  mIoU {miou:6.2f}%", flush=True)
+    seconds = time.perf_counter() - t0
+    final = curve[-1]["miou"] if curve else 0.0
+    doc = {"config": config.name, "data": args.data, "iters": args.iters, "lr": args.lr,
+           "final_miou": final, "seconds": seconds, "curve": curve}  # fmt: skip
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"{config.name}: mIoU {final:.2f}% after {args.iters} iterations, {seconds:.0f} s")
+    return 0 if final >= args.target else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
