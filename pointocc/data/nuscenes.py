@@ -1,6 +1,8 @@
-"""nuScenes readers: lidarseg / panoptic labels, OpenOccupancy ground truth, multi-sweep merging.
+"""The nuScenes dataset: `NuScenesSource`, its key frames with labels, sweeps and occupancy.
 
-The helpers are numpy only. `NuScenesSource` reads its tables either through the official
+The labels live in `nuscenes_labels`, the OpenOccupancy ground truth in `openoccupancy`, the
+occupancy grids in `grid` and the sweep geometry in the runtime (`pointocc_runtime.sweeps`); their
+names stay importable from here. `NuScenesSource` reads its tables either through the official
 nuscenes-devkit (`devkit=True`: its `NuScenes` database object, the field's reference reader,
 which loads every table and needs numpy < 2, OpenCV and matplotlib) or, by default, straight from
 the json files of the v1.0-* folder (only the tables it needs, no extra dependency). Both give the
@@ -18,7 +20,7 @@ Conventions (nuScenes):
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,97 +40,25 @@ from pointocc_runtime.sweeps import (  # noqa: F401
     transform_sweep,
 )
 
-from .sources import Frame, SourceError
-
-#: The 32 nuScenes-lidarseg general classes, in the order of their lidarseg index (0..31).
-NUSCENES_GENERAL_CLASSES: tuple[str, ...] = (
-    "noise",
-    "animal",
-    "human.pedestrian.adult",
-    "human.pedestrian.child",
-    "human.pedestrian.construction_worker",
-    "human.pedestrian.personal_mobility",
-    "human.pedestrian.police_officer",
-    "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair",
-    "movable_object.barrier",
-    "movable_object.debris",
-    "movable_object.pushable_pullable",
-    "movable_object.trafficcone",
-    "static_object.bicycle_rack",
-    "vehicle.bicycle",
-    "vehicle.bus.bendy",
-    "vehicle.bus.rigid",
-    "vehicle.car",
-    "vehicle.construction",
-    "vehicle.emergency.ambulance",
-    "vehicle.emergency.police",
-    "vehicle.motorcycle",
-    "vehicle.trailer",
-    "vehicle.truck",
-    "flat.driveable_surface",
-    "flat.other",
-    "flat.sidewalk",
-    "flat.terrain",
-    "static.manmade",
-    "static.other",
-    "static.vegetation",
-    "vehicle.ego",
+from .grid import FACE_TOLERANCE, check_occ_grid  # noqa: F401
+from .nuscenes_labels import (  # noqa: F401
+    GENERAL_TO_16,
+    NUSCENES_GENERAL_CLASSES,
+    OFFICIAL_GENERAL_TO_16,
+    _mapping_table,
+    lidarseg_16_from_general,
+    panoptic_instance,
+    panoptic_semantic,
+    read_lidarseg,
+    read_panoptic,
 )
-
-#: General class name -> challenge class id (0 = ignored). Every general class is listed.
-GENERAL_TO_16: dict[str, int] = {
-    "noise": 0,
-    "animal": 0,
-    "human.pedestrian.adult": 7,
-    "human.pedestrian.child": 7,
-    "human.pedestrian.construction_worker": 7,
-    "human.pedestrian.personal_mobility": 0,
-    "human.pedestrian.police_officer": 7,
-    "human.pedestrian.stroller": 0,
-    "human.pedestrian.wheelchair": 0,
-    "movable_object.barrier": 1,
-    "movable_object.debris": 0,
-    "movable_object.pushable_pullable": 0,
-    "movable_object.trafficcone": 8,
-    "static_object.bicycle_rack": 0,
-    "vehicle.bicycle": 2,
-    "vehicle.bus.bendy": 3,
-    "vehicle.bus.rigid": 3,
-    "vehicle.car": 4,
-    "vehicle.construction": 5,
-    "vehicle.emergency.ambulance": 0,
-    "vehicle.emergency.police": 0,
-    "vehicle.motorcycle": 6,
-    "vehicle.trailer": 9,
-    "vehicle.truck": 10,
-    "flat.driveable_surface": 11,
-    "flat.other": 12,
-    "flat.sidewalk": 13,
-    "flat.terrain": 14,
-    "static.manmade": 15,
-    "static.other": 0,
-    "static.vegetation": 16,
-    "vehicle.ego": 0,
-}
-
-#: The official general-index -> challenge-class table, used when no category.json is given.
-OFFICIAL_GENERAL_TO_16: tuple[int, ...] = (
-    0, 0, 7, 7, 7, 0, 7, 0, 0, 1, 0, 0, 8, 0, 2, 3, 3, 4, 5, 0, 0, 6, 9, 10, 11, 12, 13, 14, 15, 0,
-    16, 0,
-)  # fmt: skip
-
-#: OpenOccupancy-nuScenes grid size [x, y, z] (0.2 m voxels over [-51.2, -51.2, -5, 51.2, 51.2, 3]).
-OPENOCCUPANCY_SIZE: tuple[int, int, int] = (512, 512, 40)
-
-#: OpenOccupancy-nuScenes metric range (x_min, y_min, z_min, x_max, y_max, z_max), LiDAR frame.
-OPENOCCUPANCY_RANGE: tuple[float, float, float, float, float, float] = (
-    -51.2, -51.2, -5.0, 51.2, 51.2, 3.0,
-)  # fmt: skip
-
-#: When resampling, a voxel centre this close (in target cells) below a target face counts as on
-#: it, so centres that lie on a face in exact arithmetic all go to the upper cell despite rounding.
-FACE_TOLERANCE = 1e-6
+from .openoccupancy import (  # noqa: F401
+    OPENOCCUPANCY_RANGE,
+    OPENOCCUPANCY_SIZE,
+    openoccupancy_dense,
+    openoccupancy_resampled,
+)
+from .types import Frame, SourceError
 
 #: Scene names of the v1.0-mini splits.
 MINI_SPLITS: dict[str, tuple[str, ...]] = {
@@ -146,281 +76,6 @@ MINI_SPLITS: dict[str, tuple[str, ...]] = {
 }
 
 LIDAR_CHANNEL = "LIDAR_TOP"
-
-
-# ------------------------------------------------------------------------------------------------
-# Labels
-
-
-def _mapping_table(category: str | Path | Sequence[Any] | None) -> np.ndarray:
-    """The general-index -> 16-class lookup table (uint8 [K]) built from `category`."""
-    if category is None:
-        return np.asarray(OFFICIAL_GENERAL_TO_16, np.uint8)
-    if isinstance(category, (str, Path)):
-        with open(category) as f:
-            category = json.load(f)
-    records = list(category)
-    if not records:
-        raise ValueError("category table is empty; expected category.json records or class names")
-    if all(isinstance(r, str) for r in records):
-        pairs = list(enumerate(records))
-    elif all(isinstance(r, Mapping) for r in records):
-        missing = [r.get("name", "?") for r in records if "index" not in r]
-        if missing:
-            raise ValueError(
-                f"category.json records need a lidarseg 'index'; missing for {missing[:3]} "
-                "(a nuScenes release before lidarseg?)"
-            )
-        pairs = [(int(r["index"]), str(r["name"])) for r in records]
-    else:
-        raise ValueError(
-            "expected a path to category.json, its list of records, or a list of class names; "
-            f"found elements of type {sorted({type(r).__name__ for r in records})}"
-        )
-    unknown = sorted(name for _, name in pairs if name not in GENERAL_TO_16)
-    if unknown:
-        raise ValueError(
-            f"unknown nuScenes general classes {unknown}; expected names like "
-            f"{NUSCENES_GENERAL_CLASSES[:2]}"
-        )
-    indices = [i for i, _ in pairs]
-    if min(indices) < 0 or len(set(indices)) != len(indices):
-        raise ValueError(f"category indices must be distinct and >= 0, found {sorted(indices)}")
-    table = np.zeros(max(indices) + 1, np.uint8)
-    for i, name in pairs:
-        table[i] = GENERAL_TO_16[name]
-    return table
-
-
-def lidarseg_16_from_general(
-    labels: np.ndarray, category_json_or_names: str | Path | Sequence[Any] | None = None
-) -> np.ndarray:
-    """Map nuScenes-lidarseg general-class labels to the 16 challenge classes, by class name.
-
-    Args:
-        labels: integer [N], general class indices (the `_lidarseg.bin` content, uint8).
-        category_json_or_names: the path of category.json, its list of records (each with `name`
-            and lidarseg `index`), or the class names in index order. None uses the official
-            index table `OFFICIAL_GENERAL_TO_16`.
-
-    Returns:
-        uint8 [N], challenge class ids 1..16, 0 = ignore.
-
-    Raises:
-        ValueError: an unknown class name, or a label without a category.
-    """
-    table = _mapping_table(category_json_or_names)
-    labels = np.asarray(labels)
-    if labels.size and (labels.min() < 0 or labels.max() >= len(table)):
-        raise ValueError(
-            f"labels must be general class indices 0..{len(table) - 1}, found "
-            f"{int(labels.min())}..{int(labels.max())}"
-        )
-    return table[labels.astype(np.int64)]
-
-
-def read_lidarseg(path: str | Path) -> np.ndarray:
-    """Read a `_lidarseg.bin` file: uint8 [N] general class indices."""
-    return np.fromfile(path, np.uint8)
-
-
-def panoptic_semantic(npz: str | Path | Mapping[str, np.ndarray] | np.ndarray) -> np.ndarray:
-    """The general semantic class of every point of a nuScenes-panoptic label.
-
-    Args:
-        npz: a `_panoptic.npz` path, its loaded mapping (key `data`), or the uint16 [N] array of
-            class * 1000 + instance.
-
-    Returns:
-        uint8 [N], general class indices (feed to `lidarseg_16_from_general`).
-    """
-    if isinstance(npz, (str, Path)):
-        data = read_panoptic(npz)
-    elif isinstance(npz, np.ndarray):
-        data = npz
-    else:
-        if "data" not in npz:
-            raise ValueError(f"expected key 'data' in a panoptic npz, found {list(npz)}")
-        data = npz["data"]
-    data = np.asarray(data)
-    if data.ndim != 1 or not np.issubdtype(data.dtype, np.integer):
-        raise ValueError(f"panoptic data must be integer [N], found {data.dtype} {data.shape}")
-    semantic = data.astype(np.int64) // 1000
-    if semantic.size and semantic.max() > 255:
-        raise ValueError(f"panoptic class {int(semantic.max())} does not fit a general class id")
-    return semantic.astype(np.uint8)
-
-
-def read_panoptic(path: str | Path) -> np.ndarray:
-    """The uint16 [N] `data` array (class * 1000 + instance) of a `_panoptic.npz` file."""
-    with np.load(path) as f:
-        if "data" not in f:
-            raise ValueError(f"{path}: expected key 'data' in a panoptic npz, found {f.files}")
-        return f["data"]
-
-
-def panoptic_instance(npz_data: np.ndarray) -> np.ndarray:
-    """The instance id (0..999) of every point of a panoptic `data` array (uint16 [N])."""
-    return (np.asarray(npz_data).astype(np.int64) % 1000).astype(np.uint16)
-
-
-def _openoccupancy_rows(rows: np.ndarray, size: tuple[int, int, int]) -> np.ndarray:
-    """Checked OpenOccupancy rows as int64 [N, 4] (z, y, x, cls) for a grid of `size` [X, Y, Z]."""
-    rows = np.asarray(rows)
-    if rows.ndim != 2 or rows.shape[1] != 4:
-        raise ValueError(f"OpenOccupancy rows must be [N, 4] (z, y, x, cls), found {rows.shape}")
-    rows = rows.astype(np.int64)
-    if rows.shape[0] == 0:
-        return rows
-    z, y, x, cls = rows.T
-    for name, v, n in (("x", x, size[0]), ("y", y, size[1]), ("z", z, size[2])):
-        if v.min() < 0 or v.max() >= n:
-            raise ValueError(
-                f"OpenOccupancy {name} indices must be in 0..{n - 1} for a grid of {size}, found "
-                f"{int(v.min())}..{int(v.max())}"
-            )
-    if cls.min() < 0 or cls.max() >= 255:
-        raise ValueError(f"OpenOccupancy classes must be in 0..254, found {cls.min()}..{cls.max()}")
-    return rows
-
-
-def _majority(
-    index: np.ndarray, cls: np.ndarray, noise_last: bool = False
-) -> tuple[np.ndarray, np.ndarray]:
-    """The most frequent class per index, ties going to the smallest class id.
-
-    Args:
-        index: int64 [N] voxel index of every vote.
-        cls: int64 [N] class of every vote, 0..254 (0 = noise).
-        noise_last: rank noise (0) below every other class, so it wins only where it is alone.
-
-    Returns:
-        (int64 [V] sorted unique indices, int64 [V] their winning class).
-    """
-    pairs, counts = np.unique(index * 256 + cls, return_counts=True)
-    pi, pc = pairs // 256, pairs % 256
-    noise_rank = (pc == 0) if noise_last else np.zeros(len(pc), bool)
-    order = np.lexsort((pc, -counts, noise_rank, pi))  # per index: best rank, most votes, smallest
-    pi, pc = pi[order], pc[order]
-    first = np.ones(len(pi), bool)
-    first[1:] = pi[1:] != pi[:-1]
-    return pi[first], pc[first]
-
-
-def _as_label(cls: np.ndarray) -> np.ndarray:
-    """OpenOccupancy classes (int [V]) as labels (uint8 [V]): noise 0 -> 255 (ignore)."""
-    return np.where(cls == 0, 255, cls).astype(np.uint8)
-
-
-def openoccupancy_dense(
-    rows: np.ndarray, size: tuple[int, int, int] = OPENOCCUPANCY_SIZE
-) -> np.ndarray:
-    """Dense OpenOccupancy labels from its sparse `[z, y, x, cls]` rows.
-
-    Voxels without a row are empty (0); class 0 (noise) becomes 255 (ignore). When several rows
-    name the same voxel the most frequent class wins, ties going to the smallest class id.
-
-    Args:
-        rows: integer [N, 4], rows [z, y, x, cls] (the `occupancy/<lidar_token>.npy` content).
-        size: grid size [X, Y, Z].
-
-    Returns:
-        uint8 [X, Y, Z], 0 = empty, 1..16 classes, 255 = ignore.
-    """
-    rows = _openoccupancy_rows(rows, size)
-    sx, sy, sz = size
-    out = np.zeros((sx, sy, sz), np.uint8)
-    if rows.shape[0] == 0:
-        return out
-    z, y, x, cls = rows.T
-    voxel, winner = _majority((x * sy + y) * sz + z, cls)
-    out.reshape(-1)[voxel] = _as_label(winner)
-    return out
-
-
-def check_occ_grid(
-    occ_size: Sequence[int], occ_range: Sequence[float]
-) -> tuple[tuple[int, int, int], tuple[float, ...]]:
-    """`occ_size` as three positive ints and `occ_range` as six floats, max > min per axis.
-
-    Raises:
-        ValueError: naming what was expected and what was found.
-    """
-    size = tuple(int(n) for n in occ_size)
-    if len(size) != 3 or min(size) < 1 or any(n != s for n, s in zip(size, occ_size)):
-        raise ValueError(f"occ_size must be three positive ints [X, Y, Z], found {occ_size}")
-    bounds = tuple(float(v) for v in occ_range)
-    if len(bounds) != 6 or not np.isfinite(bounds).all():
-        raise ValueError(
-            f"occ_range must be six finite floats (x_min, y_min, z_min, x_max, y_max, z_max), "
-            f"found {occ_range}"
-        )
-    if any(hi <= lo for lo, hi in zip(bounds[:3], bounds[3:])):
-        raise ValueError(f"occ_range {bounds} needs max > min on every axis")
-    return size, bounds
-
-
-def _cell_of(
-    centres: np.ndarray, occ_size: tuple[int, int, int], occ_range: tuple[float, ...]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Target cell of metric points: half-open cells, faces within `FACE_TOLERANCE` snap up.
-
-    Args:
-        centres: float64 [V, 3] metric (x, y, z).
-        occ_size, occ_range: the target grid (checked by `check_occ_grid`).
-
-    Returns:
-        (bool [V] inside the grid, int64 [V'] flat index [X, Y, Z] of the inside points).
-    """
-    lo, hi, n = np.array(occ_range[:3]), np.array(occ_range[3:]), np.array(occ_size)
-    cell = np.floor((centres - lo) / ((hi - lo) / n) + FACE_TOLERANCE).astype(np.int64)
-    inside = ((cell >= 0) & (cell < n)).all(axis=1)
-    return inside, np.ravel_multi_index(tuple(cell[inside].T), occ_size)
-
-
-def openoccupancy_resampled(
-    rows: np.ndarray, occ_size: Sequence[int], occ_range: Sequence[float]
-) -> np.ndarray:
-    """OpenOccupancy labels resampled onto any grid `occ_size` over `occ_range`.
-
-    The rows index the native grid (`OPENOCCUPANCY_SIZE` over `OPENOCCUPANCY_RANGE`). First every
-    native voxel gets its label as in `openoccupancy_dense` (duplicate rows: majority, ties to the
-    smallest class, noise included). Then each labelled native voxel votes, by its metric centre,
-    for the target voxel holding that centre (cells are half-open [min, max); a centre on a face,
-    up to `FACE_TOLERANCE` cells, goes to the upper cell; centres outside `occ_range` are dropped).
-    Each target voxel takes:
-        - the most frequent non-noise class among its votes, ties to the smallest class id, when
-          at least one vote is not noise (noise never outvotes a class);
-        - 255 (ignore) when all its votes are noise;
-        - 0 (empty) when it has no vote.
-    On the native grid every target voxel holds exactly one native voxel, so the result equals
-    `openoccupancy_dense(rows)`.
-
-    Args:
-        rows: integer [N, 4], rows [z, y, x, cls] into the native 512 x 512 x 40 grid.
-        occ_size: target grid size [X, Y, Z].
-        occ_range: target range (x_min, y_min, z_min, x_max, y_max, z_max), LiDAR frame, metres.
-
-    Returns:
-        uint8 [X, Y, Z], 0 = empty, 1..16 classes, 255 = ignore.
-    """
-    size, bounds = check_occ_grid(occ_size, occ_range)
-    rows = _openoccupancy_rows(rows, OPENOCCUPANCY_SIZE)
-    out = np.zeros(size, np.uint8)
-    if rows.shape[0] == 0:
-        return out
-    z, y, x, cls = rows.T
-    sx, sy, sz = OPENOCCUPANCY_SIZE
-    voxel, label = _majority((x * sy + y) * sz + z, cls)  # one label per native voxel
-    native = np.stack(np.unravel_index(voxel, OPENOCCUPANCY_SIZE), axis=1)  # [V, 3] (x, y, z)
-    lo, hi = np.array(OPENOCCUPANCY_RANGE[:3]), np.array(OPENOCCUPANCY_RANGE[3:])
-    centres = lo + (native + 0.5) * ((hi - lo) / np.array(OPENOCCUPANCY_SIZE))  # [V, 3] metres
-    inside, target = _cell_of(centres, size, bounds)
-    if target.size == 0:
-        return out
-    target, winner = _majority(target, label[inside], noise_last=True)
-    out.reshape(-1)[target] = _as_label(winner)
-    return out
 
 
 def read_pcd_bin(path: str | Path) -> np.ndarray:

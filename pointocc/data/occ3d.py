@@ -22,15 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from .nuscenes import (
-    FACE_TOLERANCE,
-    OPENOCCUPANCY_RANGE,
-    OPENOCCUPANCY_SIZE,
-    NuScenesSource,
-    check_occ_grid,
-    pose_matrix,
-)
-from .sources import SourceError
+from pointocc_runtime.sweeps import pose_matrix
+
+from .grid import FACE_TOLERANCE, check_occ_grid, grid_axes, transform_grid
+from .nuscenes import NuScenesSource
+from .openoccupancy import OPENOCCUPANCY_RANGE, OPENOCCUPANCY_SIZE
+from .types import SourceError
 
 OCC3D_SIZE: tuple[int, int, int] = (200, 200, 16)
 OCC3D_RANGE: tuple[float, ...] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
@@ -155,27 +152,6 @@ def occ3d_voxel_index(ego: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray
         inside = inside & (cell >= 0) & (cell < OCC3D_SIZE[a])
         flat = flat * OCC3D_SIZE[a] + cell
     return inside, np.where(inside, flat, 0)
-
-
-def grid_axes(occ_size: tuple[int, int, int], occ_range: Sequence[float]) -> list[np.ndarray]:
-    """Voxel centre coordinates of a grid along x, y, z: float64 [X], [Y], [Z] (metres)."""
-    lo, hi = np.asarray(occ_range[:3], np.float64), np.asarray(occ_range[3:], np.float64)
-    step = (hi - lo) / np.asarray(occ_size)
-    return [lo[a] + (np.arange(occ_size[a]) + 0.5) * step[a] for a in range(3)]
-
-
-def transform_grid(axes: Sequence[np.ndarray], matrix: np.ndarray) -> list[np.ndarray]:
-    """The centres of a grid moved by a [4, 4] matrix, by broadcasting (no [N, 3] array).
-
-    Args:
-        axes: the centre coordinates along x, y, z, float [X], [Y], [Z] (`grid_axes`).
-        matrix: float [4, 4], source frame -> destination frame.
-
-    Returns:
-        [x', y', z']: float64 [X, Y, Z] each, the destination coordinates of every centre.
-    """
-    x, y, z = axes[0][:, None, None], axes[1][None, :, None], axes[2][None, None, :]
-    return [matrix[a, 0] * x + matrix[a, 1] * y + matrix[a, 2] * z + matrix[a, 3] for a in range(3)]
 
 
 def _ego_from_lidar(lidar_from_ego: np.ndarray) -> np.ndarray:

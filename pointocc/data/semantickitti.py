@@ -18,7 +18,7 @@ import numpy as np
 
 from pointocc_runtime.config import SEMANTICKITTI_CLASSES
 
-from .sources import Frame, SourceError
+from .types import Frame, SourceError
 
 #: The 19 SemanticKITTI evaluation classes (ids 1..19; 0 = ignored).
 SEMANTICKITTI19_CLASSES: tuple[str, ...] = SEMANTICKITTI_CLASSES[1:]

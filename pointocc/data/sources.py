@@ -37,39 +37,17 @@ A frame is numpy only: points, optional per-point labels, optional dense occupan
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pointocc_runtime.config import PointOccConfig
 
+from .types import Frame, SourceError
+
 #: Seeds of the evaluation scenes of the synthetic source start here (disjoint from training).
 SYNTHETIC_VAL_SEED = 1_000_000
 DEFAULT_SYNTHETIC_SCENES = 64
-
-
-class SourceError(ValueError):
-    """A data source that cannot be opened; the message says what was expected and found."""
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One LiDAR sweep and its labels.
-
-    Attributes:
-        name: an identifier (file stem or scene seed).
-        points: float32 [N, 4] or [N, 5].
-        point_labels: uint8 [N], 16-class ids, 0 = ignore; or None.
-        occupancy: uint8 [X, Y, Z] (config.occ_size), 0 = empty, 255 = ignore; or None.
-        point_instances: uint16 [N] instance ids (0 = none), where the source has them; or None.
-    """
-
-    name: str
-    points: np.ndarray
-    point_labels: np.ndarray | None = None
-    occupancy: np.ndarray | None = None
-    point_instances: np.ndarray | None = None
 
 
 class SyntheticSource(Sequence):
