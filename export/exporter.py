@@ -25,8 +25,15 @@ import torch
 
 import pointocc
 from pointocc.model import PointOcc
-from pointocc_runtime.config import PointOccConfig
-from pointocc_runtime.contract import DEFAULT_CHUNK, DEFAULT_GRID_CHUNK, contracts, graph_names
+from pointocc_runtime.config import PLANES, PointOccConfig
+from pointocc_runtime.contract import (
+    DEFAULT_CHUNK,
+    DEFAULT_GRID_CHUNK,
+    NORM_WIDTHS,
+    SPLIT_GRAPHS,
+    contracts,
+    graph_names,
+)
 from pointocc_runtime.model_dir import (
     FORMAT,
     FORMAT_VERSION,
@@ -150,6 +157,16 @@ def graph_examples(
         g = grid_chunk if static_head else min(grid_chunk, DEFAULT_GRID_CHUNK)
         columns = {k: v[:g] for k, v in grid_tables(config).columns.items()}
         examples["grid_head"] = [tpv[0], *tpv[3:]] + tensors(columns)
+    # the split projector: its traces do not depend on the values, only on the shapes
+    stats = [torch.full((w,), v) for w in NORM_WIDTHS for v in (0.0, 1.0)]  # mean, var
+    for i in range(len(NORM_WIDTHS)):
+        examples[f"point_stats{i}"] = proj_in[:1] + stats[: 2 * i]
+    examples["point_features"] = proj_in[:1] + stats
+    c, k = config.point_channels, config.groups
+    examples["planes"] = []
+    for p in PLANES:
+        cells = prepared.slots[p].cells
+        examples["planes"] += [torch.zeros(len(cells), k * c), torch.from_numpy(cells)]
     return examples
 
 
@@ -159,7 +176,7 @@ def _export_into(
     config = model.config
     model.eval()
     cons = contracts(config, chunk if static_head else None, grid_chunk if static_head else None)
-    names = graph_names(config)
+    names = graph_names(config) + SPLIT_GRAPHS
     points = toy_sweep(EXAMPLE_POINTS, seed=0) if points is None else points
     prepared = prepare_points(points, config)
     graphs = model.graphs(pointwise=BACKBONE_POINTWISE[precision])
@@ -226,7 +243,7 @@ def _export_into(
     for name in names:
         r = manifest["export"][name]
         log(
-            f"  {cons[name].file:<15} {r['bytes'] / 1e6:8.1f} MB {r['nodes']:6d} nodes  "
+            f"  {cons[name].file:<20} {r['bytes'] / 1e6:8.1f} MB {r['nodes']:6d} nodes  "
             f"max abs diff {r['max_abs']:.2e}  ({r['seconds']:.1f} s)"
         )
     return manifest

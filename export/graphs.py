@@ -17,9 +17,9 @@ from torch import Tensor, nn
 
 from pointocc_runtime.contract import GraphContract
 
-#: Smallest legal value per dynamic axis: batch-statistics BatchNorm needs 2 points; torch.export
-#: would specialise an axis whose example size is 0 or 1.
-MIN_SIZE = {"N": 2}
+#: Smallest legal value per dynamic axis: batch-statistics BatchNorm needs 2 points (a sweep's N,
+#: a chunk's n); torch.export would specialise an axis whose example size is 0 or 1.
+MIN_SIZE = {"N": 2, "n": 2}
 
 
 def dynamic_shapes(contract: GraphContract) -> tuple[tuple[dict[int, object], ...]]:

@@ -22,10 +22,11 @@ import torch
 
 from pointocc.model import PointOcc, occupancy_labels, projector_inputs
 from pointocc_runtime.config import PLANES
-from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, contracts
+from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, NORM_WIDTHS, contracts
 from pointocc_runtime.pipeline import Pipeline, labels_from_logits, projector_feed
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import grid_tables, point_tables
+from pointocc_runtime.split import chunk_bounds, pooled_slots, split_planes, sweep_statistics
 
 from .quantize import QUANTISED_GRAPHS
 
@@ -58,6 +59,35 @@ def worst(stats: list[dict[str, float]]) -> dict[str, float]:
         "max_rel": max(s["max_rel"] for s in stats),
         "cosine": min(s["cosine"] for s in stats),
     }
+
+
+def split_chunk(points: int) -> int:
+    """Points per chunk of the split projector in the parity check: three chunks a sweep."""
+    return max(2, -(-points // 3))
+
+
+def split_reference(graphs: dict, prepared, config) -> dict[str, Any]:
+    """The split projector's modules in PyTorch over chunks (`split_chunk`): each graph's feed
+    and outputs on the first chunk with the sweep's statistics (planes: on the slots pooled from
+    every chunk)."""
+
+    def run(graph: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        out = graphs[graph](*[torch.from_numpy(np.ascontiguousarray(v)) for v in feed.values()])
+        return [x.numpy() for x in (out if isinstance(out, tuple) else (out,))]
+
+    bounds = chunk_bounds(prepared.num_points, split_chunk(prepared.num_points))
+    with torch.no_grad():
+        stats = sweep_statistics(run, prepared.features, bounds)
+        a, b = bounds[0]
+        first = {"features": prepared.features[a:b], **stats}
+        graphs_in = contracts(config)
+        feeds = {
+            f"point_stats{i}": {k: first[k] for k in graphs_in[f"point_stats{i}"].input_names}
+            for i in range(len(NORM_WIDTHS))
+        }  # each with the statistics of the norms before its own
+        feeds["point_features"] = first
+        feeds["planes"] = pooled_slots(run, prepared, config, bounds, stats)
+        return {"feeds": feeds, "outputs": {g: run(g, feed) for g, feed in feeds.items()}}
 
 
 def torch_reference(model: PointOcc, points: np.ndarray, chunk: int) -> dict[str, Any]:
@@ -97,6 +127,7 @@ def torch_reference(model: PointOcc, points: np.ndarray, chunk: int) -> dict[str
             ref["logits"] = ref["point_logits"]
             ref["labels"] = labels_from_logits(ref["logits"], "seg")
     ref["planes"] = [x.numpy() for x in planes]
+    ref["split"] = split_reference(graphs, prepared, config)
     names = contracts(config)["backbone"].output_names
     ref["rows"] = {n: x.numpy() for n, x in zip(names, rows)}
     return ref
@@ -132,8 +163,23 @@ def graph_parity(pipeline: Pipeline, ref: dict[str, Any]) -> dict[str, Any]:
         )
         rewrite.append(compare(ref["grid_deployed"], ref["logits"]))
         names.append("grid_head")
+    split = []
+    if pipeline.model.split:
+        for g, feed in ref["split"]["feeds"].items():
+            got = pipeline.run_graph(g, feed)
+            contract = pipeline.model.contracts[g]
+            for spec, a, b in zip(contract.outputs, got, ref["split"]["outputs"][g]):
+                outputs[f"{g}.{spec.name}"] = compare(a, b)
+            names.append(g)
+        prepared = ref["prepared"]
+        chunk = split_chunk(prepared.num_points)
+        got = split_planes(pipeline.run_graph, prepared, pipeline.config, chunk)
+        split = [compare(a, b) for a, b in zip(got, ref["planes"])]
     graphs = {g: worst([v for k, v in outputs.items() if k.startswith(g + ".")]) for g in names}
-    return {"graphs": graphs, "outputs": outputs, "rewrite": worst(rewrite)}
+    doc = {"graphs": graphs, "outputs": outputs, "rewrite": worst(rewrite)}
+    if split:  # the split projector's planes against the whole-sweep projector's, in PyTorch
+        doc["split_projector"] = worst(split)
+    return doc
 
 
 def parity(
@@ -199,6 +245,7 @@ def parity(
     used = {p["precision"] for p in runtime["graphs"].values()} | {model_precision}
     precision = "+".join(sorted(used - {"fp32"})) or "fp32"
     passed = passed and doc["rewrite"]["max_rel"] <= MAX_REL and deterministic and threads_equal
+    passed = passed and doc.get("split_projector", {"max_rel": 0.0})["max_rel"] <= MAX_REL
     return {
         **doc,
         "precision": precision,
@@ -221,7 +268,9 @@ def format_parity(doc: dict[str, Any]) -> str:
     lines = [f"{'graph.output':<22} {'max_abs':>10} {'max_rel':>10} {'cosine':>12}"]
     for name, s in doc["outputs"].items():
         lines.append(f"{name:<22} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
-    for name in ("rewrite", "end_to_end"):
+    for name in ("rewrite", "split_projector", "end_to_end"):
+        if name not in doc:
+            continue
         s = doc[name]
         lines.append(f"{name:<22} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
     lines.append("")

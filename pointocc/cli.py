@@ -95,6 +95,39 @@ def _pipeline(args: argparse.Namespace):
     return Pipeline.from_dir(
         args.model, threads=getattr(args, "threads", None), provider=args.provider,
         precision=args.precision, drop_invalid=getattr(args, "drop_invalid", False),
+        bounds=_bounds(args), point_chunk=getattr(args, "point_chunk", None),
+    )  # fmt: skip
+
+
+def _bounds(args: argparse.Namespace):
+    """The PointBounds of --max-coordinate / --intensity (the defaults where not given)."""
+    from pointocc_runtime.preprocess import DEFAULT_BOUNDS, PointBounds
+
+    coordinate = getattr(args, "max_coordinate", None)
+    intensity = getattr(args, "intensity", None)
+    if coordinate is None and intensity is None:
+        return DEFAULT_BOUNDS
+    return PointBounds(
+        max_coordinate=DEFAULT_BOUNDS.max_coordinate if coordinate is None else coordinate,
+        intensity=DEFAULT_BOUNDS.intensity if intensity is None else intensity,
+    )
+
+
+def _add_large_sweeps(p: argparse.ArgumentParser) -> None:
+    """The options of commands that run a model directory on raw sweeps: bounds, chunks."""
+    p.add_argument(
+        "--max-coordinate", type=positive_float, default=None, metavar="M",
+        help="refuse (or with --drop-invalid drop) points with |x|, |y| or |z| beyond M metres "
+        "(default 1000)",
+    )  # fmt: skip
+    p.add_argument(
+        "--intensity", type=intensity_range, default=None, metavar="LO,HI",
+        help="the valid range of column 4 (default 0,255 as nuScenes; 0,1 for KITTI remission)",
+    )  # fmt: skip
+    p.add_argument(
+        "--point-chunk", type=point_chunk_arg, default=None, metavar="N",
+        help="run the projector over chunks of N points, in memory bounded whatever the sweep's "
+        "size (default: chunks of 32768 above 524288 points; 0: always whole)",
     )  # fmt: skip
 
 
@@ -173,6 +206,7 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     doc = {
         "points": int(len(points)), "task": task, "out": str(out), "shape": list(labels.shape),
         "timings_ms": timings, "runtime": pipeline.describe(), "dropped": pipeline.dropped,
+        "point_chunk": pipeline.split_chunk(len(points) - pipeline.dropped),
     }  # fmt: skip
     doc.update(_infer_extras(args, pipeline.config, points, labels))
     if args.json:
@@ -180,7 +214,10 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         return 0
     times = "  ".join(f"{k} {v:.0f} ms" for k, v in timings.items())
     dropped = f"  ({pipeline.dropped:,} invalid points dropped)" if pipeline.dropped else ""
-    print(f"{len(points):,} points -> {args.out} {list(labels.shape)} uint8   {times}{dropped}")
+    split = f"  (projector in chunks of {doc['point_chunk']:,})" if doc["point_chunk"] else ""
+    print(
+        f"{len(points):,} points -> {args.out} {list(labels.shape)} uint8   {times}{dropped}{split}"
+    )
     for key in ("ply", "occ3d", "render"):
         if key in doc:
             print(f"wrote {doc[key]['path'] if key != 'render' else doc[key]['png']}")
@@ -521,6 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="drop points beyond the physical bounds (|x|, |y|, |z| > 1 km, intensity outside "
         "0..255, NaN / Inf) instead of refusing the sweep; they get label 0",
     )  # fmt: skip
+    _add_large_sweeps(p)
     p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
     p.add_argument(
         "--render", default=None, metavar="PNG", help="also draw the prediction (needs matplotlib)"
@@ -673,6 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequential", action="store_true", help="no overlap of consecutive frames")
     p.add_argument("--warmup", type=int, default=1, help="first frames left out of the figures")
     p.add_argument("--out", default=None, help="folder for per-frame labels (NAME.bin / .npy)")
+    _add_large_sweeps(p)
     p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
     _add_provider(p)
     p.add_argument("--json", action="store_true", help="print one JSON document")
@@ -707,6 +746,41 @@ def missing_extra(err: ModuleNotFoundError, command: str) -> str | None:
         f"pip install 'pointocc[{extra}]' (the base install runs infer, bench, stream and "
         "info --model)"
     )
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def intensity_range(text: str) -> tuple[float, float]:
+    """--intensity LO,HI: two finite numbers, LO < HI."""
+    parts = text.split(",")
+    try:
+        lo, hi = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI such as 0,255, got {text!r}") from None
+    if not (-float("inf") < lo < hi < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected finite LO < HI, got {text!r}")
+    return lo, hi
+
+
+def point_chunk_arg(text: str) -> int:
+    """--point-chunk: 0 (always whole) or at least 2 points."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number of points, got {text!r}"
+        ) from None
+    if value < 0 or value == 1:
+        raise argparse.ArgumentTypeError(f"expected 0 (always whole) or at least 2, got {value}")
+    return value
 
 
 def threads_arg(text: str) -> int:

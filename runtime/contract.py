@@ -15,6 +15,13 @@ Graphs (R_p = rows of plane p after the neck, U/2 * V/2; H = the head's hidden w
     grid_head  occupancy models only: tpv_hw, grid_table, hw_index / hw_weight [G, 9],
                side_index / side_weight [G, 4] (G columns of the coarse grid)
                -> logits [G, Z, classes]     (G dynamic, or fixed in the static variant)
+
+The split projector (`SPLIT_GRAPHS`: the projector's function over chunks of n points, for sweeps
+too large to hold at once; `pointocc_runtime.split`):
+    point_stats{l}  features [n, 10], mean{i} / var{i} [C_i] for each batch norm i < l of the
+                    point MLP (C_i = NORM_WIDTHS) -> chunk_mean, chunk_m2 [C_l]        (n dynamic)
+    point_features  features [n, 10], mean{i} / var{i} of all 4 -> point_features [n, C]
+    planes          {p}_grouped [M_p, K * C] f32, {p}_cells [M_p] i64 -> hw, wd, dh  (M dynamic)
 """
 
 from __future__ import annotations
@@ -25,10 +32,20 @@ from .config import PLANE_AXES, PLANES, PointOccConfig
 from .pooling import ARITY, POOL_DEPTH
 from .sampling import tap_count
 
-#: Every graph a model directory can hold; occupancy models have all four, segmentation models
+#: The graphs a model directory must hold; occupancy models have all four, segmentation models
 #: no grid_head (`graph_names`).
 GRAPHS = ("projector", "backbone", "head", "grid_head")
-FILES = {g: f"{g}.onnx" for g in GRAPHS}
+#: The split projector's graphs, written by every export and optional when reading (earlier
+#: directories run every sweep through the whole-sweep projector).
+#: Widths of the point MLP's batch norms: the input's 10 features, then after its Linear 64,
+#: 128 and 256 (`pointocc.model.projector.point_mlp`).
+NORM_WIDTHS = (10, 64, 128, 256)
+SPLIT_GRAPHS = (
+    *(f"point_stats{i}" for i in range(len(NORM_WIDTHS))),
+    "point_features",
+    "planes",
+)
+FILES = {g: f"{g}.onnx" for g in GRAPHS + SPLIT_GRAPHS}
 
 Shape = tuple[int | str, ...]
 
@@ -167,4 +184,37 @@ def contracts(
             (tpv[0], *grid, *columns),
             (TensorSpec("logits", "float32", (g, z, config.num_classes)),),
         )
-    return out
+    return {**out, **split_contracts(config, planes)}
+
+
+def split_contracts(
+    config: PointOccConfig, planes: tuple[TensorSpec, ...]
+) -> dict[str, GraphContract]:
+    """The split projector's contracts; `planes` the projector's outputs."""
+    c, k = config.point_channels, config.groups
+    features = TensorSpec("features", "float32", ("n", 10))
+    stats = [
+        (TensorSpec(f"mean{i}", "float32", (w,)), TensorSpec(f"var{i}", "float32", (w,)))
+        for i, w in enumerate(NORM_WIDTHS)
+    ]
+    out = {}
+    for i, w in enumerate(NORM_WIDTHS):
+        before = tuple(spec for pair in stats[:i] for spec in pair)
+        moments = tuple(TensorSpec(f"chunk_{kind}", "float32", (w,)) for kind in ("mean", "m2"))
+        out[f"point_stats{i}"] = GraphContract(f"point_stats{i}", (features, *before), moments)
+    every = tuple(spec for pair in stats for spec in pair)
+    pooled = []
+    for p in PLANES:
+        pooled += [
+            TensorSpec(f"{p}_grouped", "float32", (f"M_{p}", k * c)),
+            TensorSpec(f"{p}_cells", "int64", (f"M_{p}",)),
+        ]
+    return {
+        **out,
+        "point_features": GraphContract(
+            "point_features",
+            (features, *every),
+            (TensorSpec("point_features", "float32", ("n", c)),),
+        ),
+        "planes": GraphContract("planes", tuple(pooled), planes),
+    }

@@ -1,5 +1,6 @@
 """The model directory: projector.onnx, backbone.onnx, head.onnx, grid_head.onnx (occupancy
-models) and manifest.json.
+models), the split projector's point_stats0..3.onnx, point_features.onnx and planes.onnx
+(optional: earlier exports lack them) and manifest.json.
 
 manifest.json holds the format version, the toolkit version, the full config, the opset, every
 graph's contract (names, dtypes, shapes) and sha256, the class names and colours, the query chunk,
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ConfigError, PointOccConfig
-from .contract import FILES, GraphContract, TensorSpec, contracts, graph_names
+from .contract import FILES, SPLIT_GRAPHS, GraphContract, TensorSpec, contracts, graph_names
 
 MANIFEST = "manifest.json"
 FORMAT = "pointocc-model"
@@ -66,6 +67,11 @@ class ModelDir:
     @property
     def static_head(self) -> bool:
         return isinstance(self.contracts["head"].inputs[-1].shape[0], int)
+
+    @property
+    def split(self) -> bool:
+        """The directory holds the split projector (`SPLIT_GRAPHS`; exports before it do not)."""
+        return all(g in self.contracts for g in SPLIT_GRAPHS)
 
     def graph_path(self, name: str) -> Path:
         return self.path / self.contracts[name].file
@@ -196,9 +202,17 @@ def read_model_dir(path: str | Path, verify: bool = True, unfinished: bool = Fal
         config = PointOccConfig.from_dict(manifest["config"])
     except ConfigError as err:
         raise ModelDirError(f"{manifest_path}: {err}") from None
-    check_manifest(manifest, manifest_path, graph_names(config))
+    held = tuple(g for g in SPLIT_GRAPHS if g in manifest["graphs"])
+    if held and len(held) != len(SPLIT_GRAPHS):
+        missing = ", ".join(g for g in SPLIT_GRAPHS if g not in held)
+        raise ModelDirError(
+            f"{manifest_path}: the split projector's graphs are incomplete (no {missing}); "
+            "re-export the model"
+        )
+    names = graph_names(config) + held
+    check_manifest(manifest, manifest_path, names)
     contracts = {}
-    for name in graph_names(config):
+    for name in names:
         entry = manifest["graphs"][name]
         contracts[name] = GraphContract(
             name,

@@ -15,17 +15,26 @@ from pathlib import Path
 import numpy as np
 
 from .config import PLANES, PointOccConfig
-from .contract import GraphContract
-from .model_dir import ModelDir, read_model_dir
+from .contract import SPLIT_GRAPHS, GraphContract
+from .model_dir import ModelDir, ModelDirError, read_model_dir
 from .pooling import FIXED_TREE_POINTS
 from .preprocess import DEFAULT_BOUNDS, PointBounds, PreparedPoints, drop_invalid, prepare_points
 from .providers import resolve_placement, versions
 from .sampling import GridTables, grid_tables, point_tables
 from .session import GraphSession
+from .split import POINT_CHUNK, SPLIT_ABOVE, split_planes
 from .upsample import occupancy_argmax
 
 #: onnxruntime memory arena per graph (see `GraphSession`).
-ARENA = {"projector": "shrink", "backbone": "shrink", "head": "keep", "grid_head": "keep"}
+ARENA = {
+    "projector": "shrink",
+    "backbone": "shrink",
+    "head": "keep",
+    "grid_head": "keep",
+    # the split projector: called once per chunk, its arena kept (twice as fast as released)
+    **dict.fromkeys(SPLIT_GRAPHS, "keep"),
+    "planes": "shrink",
+}
 
 
 def check_threads(threads) -> int | None:
@@ -65,6 +74,14 @@ def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
     if task == "seg":
         return (logits[:, 1:].argmax(axis=1) + 1).astype(np.uint8)
     return logits.argmax(axis=1).astype(np.uint8)
+
+
+def expand(values: np.ndarray, keep: np.ndarray, fill) -> np.ndarray:
+    """Rows of the kept points (K, ...) back at their places among all N (`keep` bool [N]),
+    `fill` in the rows of the dropped ones -> (N, ...)."""
+    out = np.full((len(keep), *values.shape[1:]), fill, values.dtype)
+    out[keep] = values
+    return out
 
 
 def projector_feed(
@@ -112,6 +129,7 @@ class Pipeline:
         precision: str | None = None,
         bounds: PointBounds | None = DEFAULT_BOUNDS,
         drop_invalid: bool = False,
+        point_chunk: int | None = None,
     ):
         """Args:
         model: a read model directory.
@@ -125,17 +143,33 @@ class Pipeline:
             None: finiteness only).
         drop_invalid: drop such points instead of refusing the sweep: `segment` gives them
             label 0, and `dropped` counts them after each call.
+        point_chunk: run the projector as the split graphs over chunks of this many points
+            (`split`: memory bounded whatever the sweep's size; needs a model directory with
+            the split graphs, as exports of this version have); 0: every sweep whole; None:
+            sweeps of more than SPLIT_ABOVE points in chunks of POINT_CHUNK where the directory
+            has the split graphs, smaller ones whole.
         """
         self.model = model
         self.threads = check_threads(threads)
         self.config: PointOccConfig = model.config
         self.placement = resolve_placement(provider, precision, tuple(model.contracts))
+        # the split projector's sessions open on first use (`_session`)
         self.sessions = {
-            name: GraphSession(
-                model.graph_path(name), contract, threads, self.placement[name], ARENA[name]
-            )
-            for name, contract in model.contracts.items()
+            name: self._open(name) for name in model.contracts if name not in SPLIT_GRAPHS
         }
+        whole_number = isinstance(point_chunk, int) and not isinstance(point_chunk, bool)
+        if point_chunk is not None and (not whole_number or point_chunk < 0 or point_chunk == 1):
+            raise ValueError(
+                "point_chunk must be None (split above SPLIT_ABOVE points), 0 (never split) or "
+                f"at least 2 points, got {point_chunk!r}"
+            )
+        if point_chunk:
+            if not model.split:
+                raise ModelDirError(
+                    f"{model.path} has no split projector (exported by an earlier version), so "
+                    "point_chunk cannot be used; re-export the model"
+                )
+        self.point_chunk = point_chunk
         self.bounds = bounds
         self.drop_invalid = bool(drop_invalid)
         self.dropped = 0
@@ -143,6 +177,17 @@ class Pipeline:
         #: Called with each stage's name as it starts (a progress display), or None.
         self.on_stage: Callable[[str], None] | None = None
         self._grid: GridTables | None = None
+
+    def _open(self, name: str) -> GraphSession:
+        contract = self.model.contracts[name]
+        path = self.model.graph_path(name)
+        return GraphSession(path, contract, self.threads, self.placement[name], ARENA[name])
+
+    def run_graph(self, name: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Run one graph (its session opened on first use) on {input name: array}."""
+        if name not in self.sessions:
+            self.sessions[name] = self._open(name)
+        return self.sessions[name].run(feed)
 
     @classmethod
     def from_dir(
@@ -155,7 +200,7 @@ class Pipeline:
         **options,
     ) -> Pipeline:
         """Open a model directory (hashes checked unless verify=False); `options` are the
-        remaining arguments of `Pipeline` (bounds, drop_invalid)."""
+        remaining arguments of `Pipeline` (bounds, drop_invalid, point_chunk)."""
         return cls(read_model_dir(path, verify=verify), threads, provider, precision, **options)
 
     def describe(self) -> dict:
@@ -201,12 +246,32 @@ class Pipeline:
     def prepare(self, points: np.ndarray) -> PreparedPoints:
         return self._timed("preprocess", lambda: prepare_points(points, self.config, self.bounds))
 
+    def split_chunk(self, points: int) -> int | None:
+        """Points per chunk of the split projector for a sweep of `points`, or None: whole."""
+        if self.point_chunk is not None:
+            return self.point_chunk or None
+        if points > SPLIT_ABOVE and self.model.split:
+            return POINT_CHUNK
+        return None
+
+    def project(self, prepared: PreparedPoints) -> list[np.ndarray]:
+        """The projector's planes [hw, wd, dh], whole or split (`split_chunk`)."""
+        chunk = self.split_chunk(prepared.num_points)
+        if chunk is not None:
+            return self._timed(
+                "projector", lambda: split_planes(self.run_graph, prepared, self.config, chunk)
+            )
+        contract = self.model.contracts["projector"]
+        feed = self._timed("preprocess", lambda: projector_feed(prepared, contract))
+        return self._timed("projector", lambda: self.sessions["projector"].run(feed))
+
     def tpv(self, prepared: PreparedPoints) -> dict[str, np.ndarray]:
         """Projector + backbone: the backbone's outputs by name (the hidden-wide TPV rows
         tpv_{hw,wd,dh}, (R_p, H) each, and for occupancy models the grid tables)."""
-        contract = self.model.contracts["projector"]
-        feed = self._timed("preprocess", lambda: projector_feed(prepared, contract))
-        planes = self._timed("projector", lambda: self.sessions["projector"].run(feed))
+        return self.encode(self.project(prepared))
+
+    def encode(self, planes: list[np.ndarray]) -> dict[str, np.ndarray]:
+        """The backbone on the projector's planes [hw, wd, dh]: its outputs by name."""
         backbone = self.sessions["backbone"]
         out = self._timed("backbone", lambda: backbone.run(dict(zip(PLANES, planes))))
         return dict(zip(backbone.contract.output_names, out))
@@ -277,13 +342,8 @@ class Pipeline:
         logits = self.query(self.tpv(prepared), prepared.queries)
         labels = labels_from_logits(logits, "seg")
         if keep is not None:  # dropped points: label 0, logits NaN
-            full = np.zeros(len(keep), np.uint8)
-            full[keep] = labels
-            labels = full
-            if return_logits:
-                every = np.full((len(keep), logits.shape[1]), np.nan, np.float32)
-                every[keep] = logits
-                logits = every
+            labels = expand(labels, keep, 0)
+            logits = expand(logits, keep, np.nan) if return_logits else logits
         return (labels, logits) if return_logits else labels
 
     def occupancy_logits(self, points: np.ndarray) -> np.ndarray:

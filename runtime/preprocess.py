@@ -95,6 +95,8 @@ class PointBounds:
 
 
 DEFAULT_BOUNDS = PointBounds()
+#: No physical bound, finiteness only (what `bounds=None` means).
+FINITE_ONLY = PointBounds(np.inf, (-np.inf, np.inf), np.inf)
 
 
 @dataclass(frozen=True)
@@ -169,9 +171,9 @@ def check_points(points: np.ndarray, bounds: PointBounds | None = DEFAULT_BOUNDS
             "points has 1 row; the point MLP normalises with batch statistics over the sweep "
             "and needs at least 2 points"
         )
-    bad = (bounds or PointBounds(np.inf, (-np.inf, np.inf), np.inf)).invalid(points)
+    bad = (bounds or FINITE_ONLY).invalid(points)
     if bad.any():
-        what = (bounds or PointBounds(np.inf, (-np.inf, np.inf), np.inf)).describe(points, bad)
+        what = (bounds or FINITE_ONLY).describe(points, bad)
         raise PointsError(
             f"{int(bad.sum())} of {points.shape[0]} points are invalid: {what}. Fix the reader "
             "or the sensor, or drop them (Pipeline(drop_invalid=True), `--drop-invalid`; their "
@@ -186,7 +188,7 @@ def drop_invalid(
     points: np.ndarray, bounds: PointBounds | None = DEFAULT_BOUNDS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Split off the rows that `check_points` would refuse: (kept rows, bool [N] mask of kept)."""
-    keep = ~(bounds or PointBounds(np.inf, (-np.inf, np.inf), np.inf)).invalid(points)
+    keep = ~(bounds or FINITE_ONLY).invalid(points)
     return points[keep], keep
 
 

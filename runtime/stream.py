@@ -41,9 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import PLANES
 from .io import read_points, write_atomic
-from .pipeline import check_finite, labels_from_logits, projector_feed
+from .pipeline import check_finite, expand, labels_from_logits
 from .preprocess import PreparedPoints
 from .sweeps import DEFAULT_MAX_GAP_S, StampedSweep, SweepBuffer
 from .synthetic import toy_sweep
@@ -372,9 +371,8 @@ class _Stages:
         t1 = time.perf_counter()
         run, keep = self.pipeline.valid(merged)
         prepared = self.pipeline.prepare(run)
-        feed = projector_feed(prepared, self.pipeline.model.contracts["projector"])
         t2 = time.perf_counter()
-        planes = self.pipeline.sessions["projector"].run(feed)
+        planes = self.pipeline.project(prepared)  # with the pooling trees, whole or split
         t3 = time.perf_counter()
         times = {
             "merge": push_ms + (t1 - t0) * 1e3,
@@ -387,16 +385,12 @@ class _Stages:
         pipeline, times = self.pipeline, dict(f.times)
         pipeline.timings = {}  # per call, and written by both threads here: not reported
         t0 = time.perf_counter()
-        backbone = pipeline.sessions["backbone"]
-        out = backbone.run(dict(zip(PLANES, f.planes)))
-        tpv = dict(zip(backbone.contract.output_names, out))
+        tpv = pipeline.encode(f.planes)
         t1 = time.perf_counter()
         if self.task == "seg":
             labels = labels_from_logits(pipeline.query(tpv, f.prepared.queries), "seg")
             if f.keep is not None:  # the dropped points: label 0, as `Pipeline.segment`
-                full = np.zeros(len(f.keep), np.uint8)
-                full[f.keep] = labels
-                labels = full
+                labels = expand(labels, f.keep, 0)
             t2 = t3 = time.perf_counter()
         else:
             coarse = pipeline.grid_logits(tpv)

@@ -134,8 +134,9 @@ def test_info_model_prints_the_card_with_file_hashes(capsys, exported):
     assert card["weights"]["source"] == "fresh" and card["weights"]["seed"] == 0
     assert len(card["weights"]["fingerprint"]) == 64
     assert card["checked_on"][0]["provider"] == "cpu"
+    split = {"point_features.onnx", "planes.onnx", *(f"point_stats{i}.onnx" for i in range(4))}
     assert set(card["files"]) == {
-        "projector.onnx", "backbone.onnx", "head.onnx", "grid_head.onnx", "manifest.json"
+        "projector.onnx", "backbone.onnx", "head.onnx", "grid_head.onnx", "manifest.json", *split
     }  # fmt: skip
     for name, f in card["files"].items():
         assert f["sha256"] == sha256_file(model_dir / name)

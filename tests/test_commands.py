@@ -23,7 +23,10 @@ from pointocc.cli import main
 from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.synthetic import toy_sweep
 
-GRAPH_FILES = ("projector.onnx", "backbone.onnx", "head.onnx")
+CORE_GRAPHS = ("projector", "backbone", "head")
+#: The split projector's graphs, in export order.
+SPLIT = (*(f"point_stats{i}" for i in range(4)), "point_features", "planes")
+GRAPH_FILES = tuple(f"{g}.onnx" for g in CORE_GRAPHS + SPLIT)
 MODEL_FILES = {*GRAPH_FILES, "manifest.json"}
 SEG_STAGES = {"preprocess", "projector", "backbone", "head"}
 OCC_STAGES = SEG_STAGES | {"upsample"}
@@ -37,6 +40,7 @@ PARITY_KEYS = {
     "points",
     "passed",
     "rewrite",
+    "split_projector",
     "end_to_end",
     "precision",
     "runtime",
@@ -147,11 +151,14 @@ def test_export_prints_one_line_per_graph_with_size_nodes_and_difference(seg_exp
     )
     rows = pattern.findall(stdout)
     assert [r[0] for r in rows] == list(GRAPH_FILES), stdout
-    assert sum("max abs diff" in line for line in stdout.splitlines()) == 3
-    for (file, mb, nodes, diff), name in zip(rows, ("projector", "backbone", "head")):
+    assert sum("max abs diff" in line for line in stdout.splitlines()) == len(GRAPH_FILES)
+    for (file, mb, nodes, diff), name in zip(rows, CORE_GRAPHS + SPLIT):
         assert float(mb) == pytest.approx((out / file).stat().st_size / 1e6, abs=0.051)
         assert int(nodes) == manifest["export"][name]["nodes"] > 0
-        assert 0 <= float(diff) < 1e-3
+        assert float(diff) == pytest.approx(manifest["export"][name]["max_abs"], rel=0.01)
+        # point_stats's sums of squares are large numbers: bounded relatively in the manifest
+        assert 0 <= float(diff) < 1e-3 or name.startswith("point_stats"), name
+        assert manifest["parity"]["graphs"][name]["max_rel"] <= 1e-4, name
     assert f"wrote {out}" in stdout
 
 
@@ -165,9 +172,9 @@ def test_export_warns_on_stderr_about_fresh_weights(seg_export):
     assert weights["source"] == "fresh" and weights["seed"] == 0
 
 
-def test_export_writes_exactly_the_four_model_files(seg_export):
-    """The model directory holds the three graphs and manifest.json, nothing else, and no
-    temporary directory is left beside it."""
+def test_export_writes_exactly_the_model_files(seg_export):
+    """The model directory holds the three graphs, the split projector's six and
+    manifest.json, nothing else, and no temporary directory is left beside it."""
     out, rc, _, _ = seg_export
     assert rc == 0
     assert {p.name for p in out.iterdir()} == MODEL_FILES
@@ -248,14 +255,14 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
     argv = ["parity", "--model", seg_dir, "--points", sweep_file, "--json", "--repeats", "2"]
     doc = run_json(capsys, argv)
     assert set(doc) == PARITY_KEYS
-    assert set(doc["graphs"]) == {"projector", "backbone", "head"}
+    assert set(doc["graphs"]) == {*CORE_GRAPHS, *SPLIT}
     assert doc["precision"] == "fp32"
-    for name in ("rewrite", "end_to_end"):
+    for name in ("rewrite", "split_projector", "end_to_end"):
         assert doc[name]["max_rel"] <= 1e-4, name
     for name, graph in doc["graphs"].items():
         assert set(graph) == {"max_abs", "max_rel", "cosine"}, name
         assert 0 <= graph["max_rel"] <= 1e-4, name
-        assert 0 <= graph["max_abs"] < 1e-3, name
+        assert 0 <= graph["max_abs"] < 1e-3 or name.startswith("point_stats"), name
         assert graph["cosine"] > 0.9999, name
     assert doc["label_agreement"] >= 0.9999
     assert doc["deterministic"] is True
@@ -264,7 +271,7 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
     assert doc["points"] == len(read_nuscenes(sweep_file))
     # where the graphs ran: the CPU provider in fp32 unless asked otherwise
     assert doc["runtime"]["graphs"] == {
-        g: {"provider": "cpu", "precision": "fp32"} for g in ("projector", "backbone", "head")
+        g: {"provider": "cpu", "precision": "fp32"} for g in CORE_GRAPHS + SPLIT
     }
     assert doc["runtime"]["exact"] is True
 

@@ -14,11 +14,12 @@ from pointocc_export.parity import MAX_REL, compare
 from pointocc_export.tensorrt import tensorrt_problems
 from pointocc_export.weights import build_model
 from pointocc_runtime.config import PLANES, PointOccConfig, get_config
-from pointocc_runtime.contract import contracts, graph_names
+from pointocc_runtime.contract import SPLIT_GRAPHS, contracts, graph_names
 from pointocc_runtime.model_dir import read_model_dir, sha256_file
 from pointocc_runtime.pipeline import Pipeline, projector_feed
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import point_tables
+from pointocc_runtime.split import chunk_bounds, pooled_slots, sweep_statistics
 from pointocc_runtime.synthetic import toy_sweep
 
 #: onnx element types of the contracts' dtypes.
@@ -34,6 +35,9 @@ BOUNDARIES = {
         "projector.dh": [1, 32, 16, 64], "projector.hw_rows": ["M_hw", 8],
         "backbone.tpv_hw": [704, 64], "backbone.tpv_wd": [176, 64], "backbone.tpv_dh": [256, 64],
         "head.hw_index": ["Q", 9], "head.logits": ["Q", 17],
+        "point_stats0.chunk_m2": [10], "point_stats3.var2": [128], "point_stats3.chunk_mean": [256],
+        "point_features.point_features": ["n", 32], "planes.hw_grouped": ["M_hw", 256],
+        "planes.dh": [1, 32, 16, 64],
     },
     "nano-occ": {
         "projector.hw": [1, 32, 64, 48], "projector.wd": [1, 32, 48, 8],
@@ -41,6 +45,8 @@ BOUNDARIES = {
         "backbone.tpv_hw": [768, 64], "backbone.tpv_wd": [96, 64], "backbone.tpv_dh": [128, 64],
         "backbone.grid_table": [112, 512], "head.logits": ["Q", 17],
         "grid_head.side_index": ["G", 4], "grid_head.logits": ["G", 8, 17],
+        "point_features.point_features": ["n", 32], "planes.wd_grouped": ["M_wd", 128],
+        "planes.hw": [1, 32, 64, 48],
     },
 }  # fmt: skip
 
@@ -68,7 +74,7 @@ def test_contracts_are_the_files_signatures_and_the_hand_worked_shapes(exported,
     path, model = exported(name)
     manifest = json.loads((path / "manifest.json").read_text())
     declared = {}
-    for g in graph_names(model.config):
+    for g in graph_names(model.config) + SPLIT_GRAPHS:
         entry = manifest["graphs"][g]
         signature = file_signature(path / entry["file"])
         assert {k: entry[k] for k in ("inputs", "outputs")} == signature, g
@@ -81,8 +87,9 @@ def test_contracts_are_the_files_signatures_and_the_hand_worked_shapes(exported,
 def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name):
     path, model = exported(name)
     grid = ["grid_head.onnx"] if name == "nano-occ" else []
+    split = ["point_features.onnx", "planes.onnx"] + [f"point_stats{i}.onnx" for i in range(4)]
     assert sorted(p.name for p in path.iterdir()) == sorted([
-        "backbone.onnx", "head.onnx", "manifest.json", "projector.onnx", *grid
+        "backbone.onnx", "head.onnx", "manifest.json", "projector.onnx", *grid, *split
     ])  # fmt: skip
     manifest = json.loads((path / "manifest.json").read_text())
     assert PointOccConfig.from_dict(manifest["config"]) == model.config
@@ -90,7 +97,8 @@ def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name
     assert manifest["classes"]["names"][1] == "barrier"
     assert len(manifest["classes"]["colours"]) == 17
     assert manifest["parity"]["rewrite"]["max_rel"] <= MAX_REL
-    for g in graph_names(model.config):
+    assert manifest["parity"]["split_projector"]["max_rel"] <= MAX_REL
+    for g in graph_names(model.config) + SPLIT_GRAPHS:
         entry = manifest["graphs"][g]
         assert entry["file"] == f"{g}.onnx"
         assert entry["sha256"] == sha256_file(path / entry["file"])
@@ -117,6 +125,8 @@ def test_every_graph_passes_checker_lint_and_contract(exported, name):
     )  # fmt: skip
     assert dynamic["backbone"] == () and dynamic["head"] == ("Q",)
     assert dynamic.get("grid_head", ("G",)) == ("G",)
+    assert dynamic["point_stats0"] == dynamic["point_features"] == ("n",)
+    assert dynamic["planes"] == ("M_hw", "M_wd", "M_dh")
 
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
@@ -125,7 +135,7 @@ def test_deployed_graphs_use_no_reducing_scatter_and_no_grid_sample(exported, na
     ScatterElements(max) is single-threaded, its ScatterND(max) races with duplicate indices);
     the heads read the planes with Gather, not GridSample."""
     path, model = exported(name)
-    for g in graph_names(model.config):
+    for g in graph_names(model.config) + SPLIT_GRAPHS:
         onx = onnx.load(str(path / f"{g}.onnx"), load_external_data=False)
         ops = {n.op_type for n in onx.graph.node}
         reductions = {
@@ -320,9 +330,18 @@ def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, na
         feeds["grid_head"] = {
             "tpv_hw": rows["tpv_hw"], "grid_table": rows["grid_table"], **columns,
         }  # fmt: skip
-    for g in graph_names(config):
+    bounds = chunk_bounds(prepared.num_points, 700)
+    stats = sweep_statistics(pipe.run_graph, prepared.features, bounds)
+    for i in range(4):
+        inputs = pipe.model.contracts[f"point_stats{i}"].input_names
+        feeds[f"point_stats{i}"] = {
+            k: {"features": prepared.features[:700], **stats}[k] for k in inputs
+        }
+    feeds["point_features"] = {"features": prepared.features[:700], **stats}
+    feeds["planes"] = pooled_slots(pipe.run_graph, prepared, config, bounds, stats)
+    for g in graph_names(config) + SPLIT_GRAPHS:
         onx = onnx.load(str(path / f"{g}.onnx"))
-        ours = pipe.sessions[g].run(feeds[g])
+        ours = pipe.run_graph(g, feeds[g])
         for a, b in zip(_reference_outputs(onx, feeds[g]), ours):
             stats = compare(np.asarray(a), b)
             assert stats["max_rel"] < 1e-5, (g, stats)
@@ -331,7 +350,7 @@ def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, na
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_every_graph_meets_tensorrt_10s_documented_operator_support(exported, name):
     path, _ = exported(name)
-    for graph in graph_names(get_config(name)):
+    for graph in graph_names(get_config(name)) + SPLIT_GRAPHS:
         assert tensorrt_problems(onnx.load(str(path / f"{graph}.onnx"))) == [], graph
 
 

@@ -10,9 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from pointocc.config import NUSCENES16_CLASSES, PointOccConfig
 from pointocc.data import synthetic
 from pointocc.data.synthetic import Scene, make_scene, scenes
+from pointocc_runtime.config import NUSCENES16_CLASSES, PointOccConfig
 
 SMALL = (256, 256, 20)
 RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)

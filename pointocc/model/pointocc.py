@@ -30,7 +30,7 @@ from pointocc_runtime.config import PLANES, PointOccConfig
 from pointocc_runtime.contract import DEFAULT_CHUNK
 from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
 
-from .deploy import DeployEncoder, DeployProjector, GridHead, PointHead
+from .deploy import DeployEncoder, DeployProjector, GridHead, PointHead, split_graphs
 from .head import TPVHead, upsample_tpv
 from .neck import FPN
 from .projector import Projector
@@ -89,7 +89,7 @@ class PointOcc(nn.Module):
         }
         if self.config.task == "occ":
             out["grid_head"] = GridHead(self.config, head)
-        return out
+        return {**out, **split_graphs(snapshot.lidar_tokenizer)}
 
     # -- the three stages ----------------------------------------------------------------------
 

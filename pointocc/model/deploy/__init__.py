@@ -10,11 +10,14 @@ docs/graphs.md. The files mirror the faithful model:
     deploy/encoder.py    DeployEncoder                     rewrites TPVEncoder + the head's
                                                            first Linear (the backbone graph)
     deploy/head.py       PointHead, GridHead               rewrites model/head.py
+    deploy/split.py      SplitPointMLP, SplitPlanes        the projector over chunks of points
+                                                           (point_stats0..3, point_features, planes)
 """
 
 from .encoder import DeployEncoder
 from .head import FoldedDecoder, GridHead, PointHead, softplus, tap_sum
 from .projector import DeployPointMLP, DeployProjector, padded_sum
+from .split import SplitPlanes, SplitPointMLP, split_graphs
 from .swin import (
     POINTWISE,
     BlockMerging,
@@ -39,11 +42,14 @@ __all__ = [
     "GridHead",
     "MatMulLinear",
     "PointHead",
+    "SplitPlanes",
+    "SplitPointMLP",
     "WindowOrderMSA",
     "conv1x1",
     "deploy_swin",
     "padded_sum",
     "softplus",
+    "split_graphs",
     "tap_sum",
     "window_order",
 ]
