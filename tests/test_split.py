@@ -181,3 +181,13 @@ def test_a_directory_without_the_split_graphs_runs_whole(exported, tmp_path):
     (old / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ModelDirError, match="incomplete"):
         Pipeline.from_dir(old)
+
+
+def test_split_path_keeps_the_labels_of_a_real_10_sweep_cloud(exported, real_sweeps):
+    """nuScenes' 10-sweep cloud (about 270k points) in chunks of 65,536: the whole-sweep
+    graph's occupancy labels."""
+    model_dir, _ = exported("nano-occ")
+    whole = Pipeline.from_dir(model_dir, point_chunk=0).occupancy(real_sweeps, True)
+    split = Pipeline.from_dir(model_dir, point_chunk=65_536).occupancy(real_sweeps, True)
+    assert rel(split[1], whole[1]) < REL
+    np.testing.assert_array_equal(split[0], whole[0])
