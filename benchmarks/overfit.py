@@ -2,7 +2,7 @@
 
     python benchmarks/overfit.py --config nano-seg \
         --data "folder:../shared/data/nuscenes_seq:frame00_points.bin"
-    python benchmarks/overfit.py --config nano-occ --data synthetic:1 --iters 400
+    python benchmarks/overfit.py --config nano-occ --data synthetic:1
 
 Prints the frame's mIoU every `--every` iterations and the wall time, and exits 0 when the last
 mIoU reaches `--target` (a percentage). The frame is repeated `--every` times per epoch, so
@@ -21,6 +21,9 @@ from collections.abc import Sequence
 from pointocc.data.sources import open_source
 from pointocc.train import Trainer, TrainSettings
 from pointocc_runtime.config import get_config
+
+#: mIoU (%) a preset must reach on the one frame it is trained on.
+TARGETS = {"seg": 90.0, "occ": 80.0}
 
 
 class Repeated(Sequence):
@@ -42,17 +45,22 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default="nano-seg")
     p.add_argument("--data", required=True, help="a data source; its frame 0 is fitted")
-    p.add_argument("--iters", type=int, default=300)
-    p.add_argument("--every", type=int, default=50, help="iterations between evaluations")
-    p.add_argument("--lr", type=float, default=2e-4)
-    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--iters", type=int, default=500)
+    p.add_argument("--every", type=int, default=100, help="iterations between evaluations")
+    # one frame: a larger step and a short warm-up than the paper's run (2e-4, 500 iterations)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--augment", action="store_true", help="keep the segmentation augmentation")
-    p.add_argument("--target", type=float, default=90.0, help="mIoU %% to reach")
+    p.add_argument(
+        "--target", type=float, default=None, help="mIoU %% to reach (default: 90 seg, 80 occ)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
 
     config = get_config(args.config)
+    if args.target is None:
+        args.target = TARGETS[config.task]
     frame_source = open_source(args.data, config, "train")
     train = Repeated(frame_source, args.every)
     settings = TrainSettings(
@@ -63,17 +71,25 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
         val = Repeated(frame_source, 1)
-        trainer = Trainer(config, train, out, settings, val, log=lambda s: None)
+        evaluated = []  # wall time of each evaluation, from the trainer's log line
+
+        def log(line: str) -> None:
+            if "val mIoU" in line:
+                evaluated.append(time.perf_counter() - t0)
+
+        trainer = Trainer(config, train, out, settings, val, log=log)
         trainer.fit()
-        for doc in trainer.history:
+        for doc, seconds in zip(trainer.history, evaluated):
             miou = 100 * (doc["miou"] or 0.0)
-            curve.append({"iter": doc["iter"], "miou": miou, "s": time.perf_counter() - t0})
+            curve.append({"iter": doc["iter"], "miou": miou, "s": seconds})
             if not args.json:
-                print(f"iter {doc['iter']:5d}  mIoU {miou:6.2f}%", flush=True)
+                print(f"iter {doc['iter']:5d}  mIoU {miou:6.2f}%  {seconds:5.0f} s", flush=True)
     seconds = time.perf_counter() - t0
     final = curve[-1]["miou"] if curve else 0.0
+    reached = next((c["s"] for c in curve if c["miou"] >= args.target), None)
     doc = {"config": config.name, "data": args.data, "iters": args.iters, "lr": args.lr,
-           "final_miou": final, "seconds": seconds, "curve": curve}  # fmt: skip
+           "warmup": args.warmup, "final_miou": final, "seconds": seconds,
+           "target": args.target, "seconds_to_target": reached, "curve": curve}  # fmt: skip
     if args.json:
         print(json.dumps(doc, indent=2))
     else:

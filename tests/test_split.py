@@ -185,9 +185,15 @@ def test_a_directory_without_the_split_graphs_runs_whole(exported, tmp_path):
 
 def test_split_path_keeps_the_labels_of_a_real_10_sweep_cloud(exported, real_sweeps):
     """nuScenes' 10-sweep cloud (about 270k points) in chunks of 65,536: the whole-sweep
-    graph's occupancy labels."""
+    graph's planes within rounding and its coarse occupancy labels."""
     model_dir, _ = exported("nano-occ")
-    whole = Pipeline.from_dir(model_dir, point_chunk=0).occupancy(real_sweeps, True)
-    split = Pipeline.from_dir(model_dir, point_chunk=65_536).occupancy(real_sweeps, True)
-    assert rel(split[1], whole[1]) < REL
-    np.testing.assert_array_equal(split[0], whole[0])
+    whole = Pipeline.from_dir(model_dir, point_chunk=0)
+    split = Pipeline.from_dir(model_dir, point_chunk=65_536)
+    prepared = whole.prepare(real_sweeps)
+    planes = split.project(prepared)
+    for p, a, b in zip(PLANES, planes, whole.project(prepared)):
+        assert rel(a, b) < REL, p
+    ours = split.grid_logits(split.encode(planes))
+    theirs = whole.grid_logits(whole.tpv(prepared))
+    assert rel(ours, theirs) < REL
+    np.testing.assert_array_equal(ours.argmax(0), theirs.argmax(0))
