@@ -149,27 +149,26 @@ class Pipeline:
             sweeps of more than SPLIT_ABOVE points in chunks of POINT_CHUNK where the directory
             has the split graphs, smaller ones whole.
         """
-        self.model = model
-        self.threads = check_threads(threads)
-        self.config: PointOccConfig = model.config
-        self.placement = resolve_placement(provider, precision, tuple(model.contracts))
-        # the split projector's sessions open on first use (`_session`)
-        self.sessions = {
-            name: self._open(name) for name in model.contracts if name not in SPLIT_GRAPHS
-        }
         whole_number = isinstance(point_chunk, int) and not isinstance(point_chunk, bool)
         if point_chunk is not None and (not whole_number or point_chunk < 0 or point_chunk == 1):
             raise ValueError(
                 "point_chunk must be None (split above SPLIT_ABOVE points), 0 (never split) or "
                 f"at least 2 points, got {point_chunk!r}"
             )
-        if point_chunk:
-            if not model.split:
-                raise ModelDirError(
-                    f"{model.path} has no split projector (exported by an earlier version), so "
-                    "point_chunk cannot be used; re-export the model"
-                )
+        if point_chunk and not model.split:
+            raise ModelDirError(
+                f"{model.path} has no split projector (exported by an earlier version), so "
+                "point_chunk cannot be used; re-export the model"
+            )
         self.point_chunk = point_chunk
+        self.model = model
+        self.threads = check_threads(threads)
+        self.config: PointOccConfig = model.config
+        self.placement = resolve_placement(provider, precision, tuple(model.contracts))
+        # the split projector's sessions open on first use (`run_graph`)
+        self.sessions = {
+            name: self._open(name) for name in model.contracts if name not in SPLIT_GRAPHS
+        }
         self.bounds = bounds
         self.drop_invalid = bool(drop_invalid)
         self.dropped = 0

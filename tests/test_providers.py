@@ -12,6 +12,7 @@ import pytest
 
 import pointocc_runtime.providers as providers
 from pointocc.cli import main as cli
+from pointocc_runtime.contract import SPLIT_GRAPHS
 from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.providers import (
     Placement,
@@ -136,7 +137,10 @@ def test_cli_errors_are_one_line_and_reports_say_where_graphs_ran(exported, tmp_
     assert not out.exists()
     assert cli(["bench", "--model", str(path), "--runs", "1", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["runtime"]["graphs"] == {g: {"provider": "cpu", "precision": "fp32"} for g in SEG}
+    # every graph of the directory, the split projector's too
+    assert doc["runtime"]["graphs"] == {
+        g: {"provider": "cpu", "precision": "fp32"} for g in SEG + SPLIT_GRAPHS
+    }
     assert doc["runtime"]["exact"] is True
     assert doc["runtime"]["versions"]["onnxruntime"] == ort.__version__
 
