@@ -7,6 +7,12 @@
 Prints the frame's mIoU every `--every` iterations and the wall time, and exits 0 when the last
 mIoU reaches `--target` (a percentage). The frame is repeated `--every` times per epoch, so
 the trainer's end-of-epoch evaluation runs every `--every` iterations.
+
+Occupancy is fitted on the training grid: the head answers the grid coarsened by 2 and the loss
+compares it with the 2 x 2 x 2-reduced labels, so the overfit is measured there
+("training_grid" in `pointocc.evaluate`). The benchmark's full-grid mIoU is printed beside it,
+with what a perfect fit of the training grid scores on the full grid ("coarse_fit"): on a
+128 x 128 x 16 grid the coarsening alone keeps that near 50%.
 """
 
 from __future__ import annotations
@@ -19,10 +25,11 @@ import time
 from collections.abc import Sequence
 
 from pointocc.data.sources import open_source
+from pointocc.evaluate import evaluate
 from pointocc.train import Trainer, TrainSettings
 from pointocc_runtime.config import get_config
 
-#: mIoU (%) a preset must reach on the one frame it is trained on.
+#: mIoU (%) a preset must reach on the one frame it is trained on (occ: on the training grid).
 TARGETS = {"seg": 90.0, "occ": 80.0}
 
 
@@ -59,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     config = get_config(args.config)
+    occ = config.task == "occ"
     if args.target is None:
         args.target = TARGETS[config.task]
     frame_source = open_source(args.data, config, "train")
@@ -80,21 +88,37 @@ def main(argv: list[str] | None = None) -> int:
         trainer = Trainer(config, train, out, settings, val, log=log)
         trainer.fit()
         for doc, seconds in zip(trainer.history, evaluated):
-            miou = 100 * (doc["miou"] or 0.0)
-            curve.append({"iter": doc["iter"], "miou": miou, "s": seconds})
+            point = {"iter": doc["iter"], "miou": pct(doc["miou"]), "s": seconds}
+            if occ:  # the fit is measured on the training grid; the full grid beside it
+                point["miou"] = pct(doc["training_grid"]["miou"])
+                point["full_grid_miou"] = pct(doc["miou"])
+            curve.append(point)
             if not args.json:
-                print(f"iter {doc['iter']:5d}  mIoU {miou:6.2f}%  {seconds:5.0f} s", flush=True)
+                full = f"  full grid {point['full_grid_miou']:6.2f}%" if occ else ""
+                print(f"iter {doc['iter']:5d}  mIoU {point['miou']:6.2f}%{full}  {seconds:5.0f} s")
     seconds = time.perf_counter() - t0
     final = curve[-1]["miou"] if curve else 0.0
     reached = next((c["s"] for c in curve if c["miou"] >= args.target), None)
     doc = {"config": config.name, "data": args.data, "iters": args.iters, "lr": args.lr,
            "warmup": args.warmup, "final_miou": final, "seconds": seconds,
            "target": args.target, "seconds_to_target": reached, "curve": curve}  # fmt: skip
+    if occ:
+        doc["measured_on"] = "training grid"
+        doc["coarse_fit_miou"] = pct(
+            evaluate(trainer.model, val, coarse_fit=True)["coarse_fit"]["miou"]
+        )
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
-        print(f"{config.name}: mIoU {final:.2f}% after {args.iters} iterations, {seconds:.0f} s")
+        where = " on the training grid" if occ else ""
+        print(f"{config.name}: mIoU {final:.2f}%{where}, {args.iters} iterations, {seconds:.0f} s")
+        if occ:
+            print(f"full grid: a perfect training-grid fit scores {doc['coarse_fit_miou']:.2f}%")
     return 0 if final >= args.target else 1
+
+
+def pct(value: float | None) -> float:
+    return 100 * (value or 0.0)
 
 
 if __name__ == "__main__":

@@ -349,7 +349,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     on_frame = _frame_renderer(args.render_dir, model.config) if args.render_dir else None
     with _progress(args, "eval", len(source)) as bar:
         log = progress_log(bar, args.json, notes=False)
-        result = evaluate(model, source, log=log, on_frame=on_frame)
+        result = evaluate(model, source, log=log, on_frame=on_frame, coarse_fit=args.coarse_fit)
     if args.save:
         save_json(result, args.save)
     doc = eval_document(result, model.config.task)
@@ -654,6 +654,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--render-dir", default=None, metavar="DIR",
         help="draw one picture per frame here: prediction, ground truth, errors",
+    )  # fmt: skip
+    p.add_argument(
+        "--coarse-fit", action="store_true",
+        help="occupancy: also score a perfect fit of the training grid on the full grid "
+        "(the reference the coarsening leaves; `coarse_fit` in the JSON)",
     )  # fmt: skip
     _add_provider(p)
     p.add_argument("--json", action="store_true", help="print one JSON document")

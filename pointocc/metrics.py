@@ -303,12 +303,17 @@ def _percent(value: float | None) -> str:
     return "absent" if value is None else f"{100.0 * value:6.2f}"
 
 
+#: Occupancy figures beside the benchmark's (`pointocc.evaluate`) and their names in tables.
+GRID_LABELS = (("training_grid", "training grid"), ("coarse_fit", "perfect coarse fit"))
+
+
 def format_table(result: dict[str, Any]) -> str:
     """A per-class table of a result dict, IoU in percent; print it.
 
     Absent classes show "absent" and the header says how many classes the mean is over.
     """
-    width = max([len("class"), *(len(name) for name in result["iou"])]) + 2
+    extra = [f"geometry, {label}" for key, label in GRID_LABELS if key in result]
+    width = max([len("class"), *(len(name) for name in [*result["iou"], *extra])]) + 2
     lines = [
         f"{result['benchmark']}: mIoU over {result['num_classes_scored']} of "
         f"{len(result['iou'])} classes ({len(result['absent'])} absent from the ground truth)",
@@ -321,6 +326,11 @@ def format_table(result: dict[str, Any]) -> str:
     for key in ("geometry_iou", "completion_iou", "free_iou"):
         if key in result:
             lines.append(f"{key.replace('_', ' '):<{width}}{_percent(result[key])}")
+    for key, label in GRID_LABELS:
+        if key in result:  # occupancy: the grid the head is trained on, and a reference
+            grid = result[key]
+            lines.append(f"{'mIoU, ' + label:<{width}}{_percent(grid['miou'])}")
+            lines.append(f"{'geometry, ' + label:<{width}}{_percent(grid['geometry_iou'])}")
     for name, count in result.get("absent_predicted", {}).items():
         lines.append(f"note: {name} is absent from the ground truth but predicted {count} times")
     return "\n".join(lines)

@@ -80,6 +80,9 @@ def run_figure(train: list[dict], val: list[dict], title: str = ""):
         if any("geometry_iou" in r for r in val):
             geo = [_pct(r.get("geometry_iou")) for r in val]
             miou_ax.plot(epochs, geo, "s--", color="C1", label="geometry IoU")
+        if any("training_grid" in r for r in val):  # occupancy: what the loss fits
+            grid = [_pct(r.get("training_grid", {}).get("miou")) for r in val]
+            miou_ax.plot(epochs, grid, "^:", color="C2", label="mIoU, training grid")
         miou_ax.legend(fontsize=8)
         names = list(val[-1].get("iou", {}))
         for k, name in enumerate(names):

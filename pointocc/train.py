@@ -336,7 +336,9 @@ class Trainer:
             fh.write(json.dumps(doc) + "\n")
         if writer:
             writer.add_scalar("val/miou", result["miou"] or 0.0, self.step)
-        self.log(f"epoch {epoch}: val mIoU {_pct(result['miou'])}")
+        grid = result.get("training_grid")
+        also = f" (training grid {_pct(grid['miou'])})" if grid else ""
+        self.log(f"epoch {epoch}: val mIoU {_pct(result['miou'])}{also}")
         self.log(format_table(result))
 
 

@@ -150,9 +150,13 @@ def test_eval_render_dir_draws_one_picture_per_frame(capsys, tmp_path, exported)
     out = tmp_path / "pictures"
     doc = run_json(
         capsys, "eval", "--model", str(model_dir), "--data", "synthetic:2",
-        "--render-dir", str(out), "--json",
+        "--render-dir", str(out), "--coarse-fit", "--json",
     )  # fmt: skip
     assert doc["task"] == "occ"
+    # the ONNX pipeline's coarse logits score the training grid; the perfect-fit reference of
+    # these two synthetic scenes is near 54% whatever the model
+    assert 0 <= doc["training_grid"]["geometry_iou"] <= 1
+    assert 0.45 <= doc["coarse_fit"]["miou"] <= 0.65
     assert sorted(p.name for p in out.iterdir()) == [
         "synthetic-1000000.png", "synthetic-1000001.png"
     ]  # fmt: skip

@@ -143,9 +143,10 @@ def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, cap
     assert main(["eval", "--checkpoint", str(out / "last.pt"), "--data", "synthetic:1",
                  "--json"]) == 0  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc) == {"task", "miou", "iou", "geometry_iou"}
+    assert set(doc) == {"task", "miou", "iou", "geometry_iou", "training_grid"}
     assert doc["task"] == "occ" and len(doc["iou"]) == 16
     assert 0 <= doc["geometry_iou"] <= 1
+    assert set(doc["training_grid"]) == {"miou", "geometry_iou", "iou"}
     assert all(v is None or 0 <= v <= 1 for v in doc["iou"].values())
 
     # the trained checkpoint exports, and the ONNX pipeline gives PyTorch's labels
