@@ -25,7 +25,8 @@ import time
 from collections.abc import Sequence
 
 from pointocc.data.sources import open_source
-from pointocc.evaluate import evaluate
+from pointocc.evaluate import coarse_fit_labels, training_labels
+from pointocc.metrics import ConfusionMatrix, openoccupancy_metrics
 from pointocc.train import Trainer, TrainSettings
 from pointocc_runtime.config import get_config
 
@@ -104,9 +105,7 @@ def main(argv: list[str] | None = None) -> int:
            "target": args.target, "seconds_to_target": reached, "curve": curve}  # fmt: skip
     if occ:
         doc["measured_on"] = "training grid"
-        doc["coarse_fit_miou"] = pct(
-            evaluate(trainer.model, val, coarse_fit=True)["coarse_fit"]["miou"]
-        )
+        doc["coarse_fit_miou"] = pct(coarse_fit_miou(val.frame.occupancy, config))
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
@@ -115,6 +114,14 @@ def main(argv: list[str] | None = None) -> int:
         if occ:
             print(f"full grid: a perfect training-grid fit scores {doc['coarse_fit_miou']:.2f}%")
     return 0 if final >= args.target else 1
+
+
+def coarse_fit_miou(occupancy, config) -> float | None:
+    """The full-grid mIoU of a perfect fit of the training grid: no model involved."""
+    fit = coarse_fit_labels(training_labels(occupancy), config.num_classes, config.occ_coarse_ratio)
+    cm = ConfusionMatrix(config.num_classes)
+    cm.update(fit, occupancy, mask=occupancy != 255)
+    return openoccupancy_metrics(cm)["miou"]
 
 
 def pct(value: float | None) -> float:

@@ -640,6 +640,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=10, help="print a loss line every N iterations")
     p.add_argument("--no-augment", action="store_true", help="no segmentation augmentation")
     p.add_argument(
+        "--occ-augment", action="store_true",
+        help="occupancy: flip x / y and swap them, points and ground truth together (not in the "
+        "original's recipe, which trains occupancy unaugmented)",
+    )  # fmt: skip
+    p.add_argument(
         "--amp", choices=["auto", "on", "off"], default="auto",
         help="bf16 autocast: auto = on CUDA only; on = also on CPU (AVX-512/AMX)",
     )  # fmt: skip

@@ -31,7 +31,13 @@ from pointocc_runtime.pipeline import Pipeline, labels_from_logits
 from pointocc_runtime.preprocess import prepare_points
 
 from .losses import reduce_labels_2x2x2
-from .metrics import ConfusionMatrix, lidarseg_metrics, openoccupancy_metrics, point_metrics
+from .metrics import (
+    GRID_LABELS,
+    ConfusionMatrix,
+    lidarseg_metrics,
+    openoccupancy_metrics,
+    point_metrics,
+)
 from .model import PointOcc, occupancy_labels
 
 
@@ -90,15 +96,16 @@ def evaluate(
     if not onnx:
         model.eval()
     occ = config.task == "occ"
+    run = pipeline_predict if onnx else predict
     cm = ConfusionMatrix(config.num_classes)
-    cm_train, cm_fit = ConfusionMatrix(config.num_classes), ConfusionMatrix(config.num_classes)
+    if occ:
+        cm_train, cm_fit = ConfusionMatrix(config.num_classes), ConfusionMatrix(config.num_classes)
     for i in range(len(source)):
         frame = source[i]
         if occ and frame.occupancy is None:
             raise ValueError(f"frame {frame.name} has no occupancy labels to evaluate against")
         if config.task == "seg" and frame.point_labels is None:
             raise ValueError(f"frame {frame.name} has no point labels to evaluate against")
-        run = pipeline_predict if onnx else predict
         if occ:
             pred, coarse = run(model, frame.points, return_coarse=True)
             known = frame.occupancy != 255
@@ -138,7 +145,7 @@ def eval_document(result: dict[str, Any], task: str) -> dict[str, Any]:
     doc = {"task": task, "miou": result["miou"], "iou": result["iou"]}
     if task == "occ":
         doc["geometry_iou"] = result["geometry_iou"]
-        for key in ("training_grid", "coarse_fit"):
+        for key, _ in GRID_LABELS:
             if key in result:
                 doc[key] = result[key]
     return doc

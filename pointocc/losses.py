@@ -79,28 +79,34 @@ def reduce_labels_2x2x2(labels: Tensor) -> Tensor:
             f"reduce_labels_2x2x2 needs even grid sizes, got {(sx, sy, sz)}; crop or pad the "
             "labels to even sizes first"
         )
-    x = x.long()
     if x.numel() and (int(x.min()) < 0 or int(x.max()) > 255):
         raise LabelError(
             f"occupancy labels must lie in 0..255, found {int(x.min())}..{int(x.max())}"
         )
+    x = x.to(torch.int16)  # 0..255, and scores up to 8 * 256 (`_block_mode`)
     cx, cy, cz = sx // 2, sy // 2, sz // 2
     blocks = (
         x.reshape(b, cx, 2, cy, 2, cz, 2).permute(0, 1, 3, 5, 2, 4, 6).reshape(b, cx, cy, cz, 8)
     )  # (B, X/2, Y/2, Z/2, 8)
-    occupied = blocks != OCC_EMPTY  # (..., 8)
+    nonempty = (blocks != OCC_EMPTY).any(-1)  # (B, X/2, Y/2, Z/2)
+    out = torch.zeros(nonempty.shape, dtype=torch.long, device=x.device)  # all-empty blocks: 0
+    out[nonempty] = _block_mode(blocks[nonempty]).long()  # most blocks of a scene are empty
+    return out[0] if unbatched else out
+
+
+def _block_mode(blocks: Tensor) -> Tensor:
+    """(N, 8) blocks with at least one non-empty voxel -> (N,) labels by the rule above."""
+    occupied = blocks != OCC_EMPTY  # (N, 8)
     # How often each voxel's value occurs among the block's non-empty voxels; empties count 0.
-    same = (blocks.unsqueeze(-1) == blocks.unsqueeze(-2)) & occupied.unsqueeze(-2)  # (..., 8, 8)
-    counts = same.sum(-1) * occupied  # (..., 8)
+    same = (blocks.unsqueeze(-1) == blocks.unsqueeze(-2)) & occupied.unsqueeze(-2)  # (N, 8, 8)
+    counts = same.sum(-1) * occupied  # (N, 8)
     # One integer orders (count desc, value asc): values are < 256, so a larger count always
     # beats any value difference; equal scores mean the same value, so any index is right.
-    score = counts * 256 - blocks  # (..., 8)
-    best = score.argmax(-1, keepdim=True)  # (..., 1)
-    best_count = counts.gather(-1, best).squeeze(-1)  # (B, X/2, Y/2, Z/2)
+    score = counts * 256 - blocks  # (N, 8)
+    best = score.argmax(-1, keepdim=True)  # (N, 1)
+    best_count = counts.gather(-1, best).squeeze(-1)  # (N,)
     best_value = blocks.gather(-1, best).squeeze(-1)
-    out = torch.where(best_count >= 2, best_value, torch.full_like(best_value, OCC_IGNORE))
-    out = torch.where(occupied.any(-1), out, torch.full_like(out, OCC_EMPTY))
-    return out[0] if unbatched else out
+    return torch.where(best_count >= 2, best_value, torch.full_like(best_value, OCC_IGNORE))
 
 
 def voxel_majority_labels(

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
 
-from .data.augment import augment_points
+from .data.augment import augment_occupancy, augment_points, check_occupancy_symmetric
 from .data.sources import Frame
 from .evaluate import eval_document, evaluate
 from .losses import (
@@ -80,6 +80,7 @@ class TrainSettings:
     seed: int = 0
     amp: bool | None = None  # None: bf16 autocast on CUDA, off on CPU
     augment: bool = True  # segmentation only
+    occ_augment: bool = False  # occupancy grid symmetries (not the original's recipe)
     log_every: int = 10
     checkpoint_every: int = 0  # iterations; 0: at the end of each epoch only
 
@@ -137,16 +138,20 @@ class LossModel(nn.Module):
         return loss, {k: float(v.detach()) for k, v in terms.items()}
 
 
-def frame_tensors(frame: Frame, config: PointOccConfig, rng, augment: bool, device):
+def frame_tensors(
+    frame: Frame, config: PointOccConfig, rng, augment: bool, device, occ_augment: bool = False
+):
     """A frame -> (projector inputs, queries, targets) on the device."""
-    points = frame.points
+    points, occupancy = frame.points, frame.occupancy
     if config.task == "seg" and augment:
         points = augment_points(points, rng)
+    if config.task == "occ" and occ_augment:
+        points, occupancy = augment_occupancy(points, occupancy, rng)
     prepared = prepare_points(points, config)
     inputs = projector_inputs(prepared, device)
     queries = torch.from_numpy(prepared.queries).to(device)
     if config.task == "occ":
-        occ = torch.from_numpy(frame.occupancy.astype(np.int64))
+        occ = torch.from_numpy(occupancy.astype(np.int64))
         targets = {"occupancy": reduce_labels_2x2x2(occ).to(device)}
     else:
         labels = torch.from_numpy(frame.point_labels.astype(np.int64))
@@ -174,6 +179,10 @@ class Trainer:
         log: Callable[[str], None] = print,
     ):
         self.config, self.source, self.val, self.s = config, train_source, val_source, settings
+        if settings.occ_augment:
+            if config.task != "occ":
+                raise ValueError(f"--occ-augment needs an occupancy config, not {config.name}")
+            check_occupancy_symmetric(config.occ_size, config.occ_range)
         self.out = Path(out_dir)
         self.rank, self.world = _dist_setup()
         self._log = log if self.rank == 0 else (lambda s: None)
@@ -261,8 +270,9 @@ class Trainer:
         for j, index in enumerate(indices):
             rng = np.random.default_rng([self.s.seed, epoch, index])
             inputs, queries, targets = frame_tensors(
-                self.source[index], self.config, rng, self.s.augment, self.device
-            )
+                self.source[index], self.config, rng, self.s.augment, self.device,
+                self.s.occ_augment,
+            )  # fmt: skip
             sync = j == len(indices) - 1 or self.world == 1
             context = self.ddp.no_sync() if not sync else nullcontext()
             with context:
@@ -382,6 +392,7 @@ def main_train(args, log=print) -> int:
         iters=args.iters, epochs=args.epochs, batch=args.batch, lr=args.lr,
         warmup_iters=args.warmup, seed=args.seed, log_every=args.log_every,
         checkpoint_every=args.checkpoint_every, augment=not args.no_augment,
+        occ_augment=args.occ_augment,
         amp={"auto": None, "on": True, "off": False}[args.amp],
     )  # fmt: skip
     train_source = open_source(args.data, config, "train")

@@ -350,7 +350,11 @@ PRESETS: dict[str, PointOccConfig] = {
     # Tiny variants for CI and CPU training. They keep every code path of the paper configs:
     # a dropped group remainder (seg: phi 44 / 8 -> 5, drops 4 cells),
     # window padding (no size is a multiple of 7) and shift masks (sizes above the window), FPN.
-    "nano-occ": _nano("nano-occ", "occ", (64, 48, 8), groups=4),
+    # nano-occ's partition is about as fine per voxel of its 128 x 128 x 16 grid as occ's is per
+    # voxel of OpenOccupancy's: 2.0 rho cells, 0.41 phi cells (at 30 m) and 1.0 z cell per voxel
+    # edge (occ: 1.9, 0.38, 0.8). The earlier 64 x 48 x 8 had occ-s's proportions (1.0, 0.2,
+    # 0.5) and learnt less at about the same cost (docs/performance.md, "Training runs").
+    "nano-occ": _nano("nano-occ", "occ", (128, 96, 16), groups=4),
     "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8),
     # nano-seg with SemanticKITTI's class set (train with semantickitti:PATH).
     "nano-seg-kitti": _nano("nano-seg-kitti", "seg", (64, 44, 16), groups=8).replace(

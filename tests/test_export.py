@@ -27,8 +27,8 @@ ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64
 
 #: Static shapes at the graph boundaries, worked out by hand from the nano presets (C = 32,
 #: hidden 64, 17 classes, 3 x 3 taps per plane): nano-seg's partition is 64 x 44 x 16, so its
-#: neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is 64 x 48 x 8 (rows 32 * 24, 24 * 4,
-#: 4 * 32) with a coarse grid of height 8, so its grid table is (48 + 64, 8 * 64).
+#: neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is 128 x 96 x 16 (rows 64 * 48, 48 * 8,
+#: 8 * 64) with a coarse grid of height 8, so its grid table is (96 + 128, 8 * 64).
 BOUNDARIES = {
     "nano-seg": {
         "projector.hw": [1, 32, 64, 44], "projector.wd": [1, 32, 44, 16],
@@ -40,13 +40,13 @@ BOUNDARIES = {
         "planes.dh": [1, 32, 16, 64],
     },
     "nano-occ": {
-        "projector.hw": [1, 32, 64, 48], "projector.wd": [1, 32, 48, 8],
-        "projector.dh": [1, 32, 8, 64], "projector.hw_rows": ["M_hw", 4],
-        "backbone.tpv_hw": [768, 64], "backbone.tpv_wd": [96, 64], "backbone.tpv_dh": [128, 64],
-        "backbone.grid_table": [112, 512], "head.logits": ["Q", 17],
+        "projector.hw": [1, 32, 128, 96], "projector.wd": [1, 32, 96, 16],
+        "projector.dh": [1, 32, 16, 128], "projector.hw_rows": ["M_hw", 4],
+        "backbone.tpv_hw": [3072, 64], "backbone.tpv_wd": [384, 64], "backbone.tpv_dh": [512, 64],
+        "backbone.grid_table": [224, 512], "head.logits": ["Q", 17],
         "grid_head.side_index": ["G", 4], "grid_head.logits": ["G", 8, 17],
         "point_features.point_features": ["n", 32], "planes.wd_grouped": ["M_wd", 128],
-        "planes.hw": [1, 32, 64, 48],
+        "planes.hw": [1, 32, 128, 96],
     },
 }  # fmt: skip
 

@@ -122,8 +122,10 @@ def test_nano_forward_runs_every_module_with_the_expected_shapes(name):
 
 
 def test_head_sampled_at_a_cell_centre_equals_the_plane_pixels():
-    """A query at (i + .5, j + .5, k + .5) reads hw[i, j] + wd[j, k] + dh[k, i] exactly (up to
-    float32 rounding of the normalised coordinate, < 1e-5 here)."""
+    """A query at (i + .5, j + .5, k + .5) reads hw[i, j] + wd[j, k] + dh[k, i] exactly, up to
+    float32 rounding of the sampling coordinate: grid_sample's pixel coordinate lies up to about
+    one ulp of the plane's size off the centre, which mixes in that fraction of a neighbour's
+    difference, on 2 axes of 3 planes."""
     config = get_config("nano-occ")
     head = PointOcc(config).tpv_aggregator
     gen = torch.Generator().manual_seed(0)
@@ -134,9 +136,11 @@ def test_head_sampled_at_a_cell_centre_equals_the_plane_pixels():
     queries = torch.tensor([[i + 0.5, j + 0.5, k + 0.5] for i, j, k in cells])
     fused = head.sample(planes, queries)  # (Q, F)
     hw, wd, dh = (x[0] for x in planes)
+    step = max(float(x.diff(dim=d).abs().max()) for x in planes for d in (2, 3))
+    atol = 6 * float(np.spacing(np.float32(max(config.grid_size)))) * step  # 6.3e-4 here
     for row, (i, j, k) in enumerate(cells):
         expected = hw[:, i, j] + wd[:, j, k] + dh[:, k, i]
-        torch.testing.assert_close(fused[row], expected, atol=1e-5, rtol=0)
+        torch.testing.assert_close(fused[row], expected, atol=atol, rtol=0)
 
 
 def test_head_border_padding_clamps_outside_queries():

@@ -161,16 +161,16 @@ def test_prepare_points_matches_per_point_reference(name):
 
 
 def test_exact_cell_edges_nano_occ():
-    """nano-occ cells are exact binary fractions (rho 0.78125 m, z 1 m), so a point on an edge
+    """nano-occ cells are exact binary fractions (rho 0.390625 m, z 0.5 m), so a point on an edge
     k * cell lies in cell k; the range maximum and beyond go to the last cell, below it to cell 0;
-    phi = 0 is the middle phi edge -> cell 24; phi = +pi (y = 0, x < 0) is past max PI = 3.1415926
+    phi = 0 is the middle phi edge -> cell 48; phi = +pi (y = 0, x < 0) is past max PI = 3.1415926
     -> last phi cell, and phi = -pi (y = -0.0, x < 0) is below -PI -> phi cell 0."""
     config = get_config("nano-occ")
     n_rho, n_phi, n_z = config.grid_size
-    assert config.cell_size[0] == 0.78125 and config.cell_size[2] == 1.0
+    assert config.cell_size[0] == 0.390625 and config.cell_size[2] == 0.5
     ks = np.arange(n_rho + 1)
-    xyz = np.stack([ks * 0.78125, np.zeros(n_rho + 1), np.full(n_rho + 1, 0.5)], axis=1)
-    zs = np.arange(-5.0, 3.5, 1.0)  # -5, -4, ..., 3: every z edge
+    xyz = np.stack([ks * 0.390625, np.zeros(n_rho + 1), np.full(n_rho + 1, 0.25)], axis=1)
+    zs = np.arange(-5.0, 3.25, 0.5)  # -5, -4.5, ..., 3: every z edge
     xyz_z = np.stack([np.full(zs.size, 5.0), np.zeros(zs.size), zs], axis=1)
     pi_rows = np.array(
         [[-3.0, 0.0, 0.0], [-3.0, -0.0, 0.0], [-60.0, 0.0, -9.0], [-60.0, -0.0, 9.0]]
@@ -181,13 +181,13 @@ def test_exact_cell_edges_nano_occ():
     cell = prepare_points(pts, config).cell
 
     np.testing.assert_array_equal(cell[: n_rho + 1, 0], np.minimum(ks, n_rho - 1))
-    np.testing.assert_array_equal(cell[: n_rho + 1, 2], np.full(n_rho + 1, 5))  # z 0.5 -> cell 5
-    # phi = 0 (y = 0, x >= 0) is the edge PI / (2 PI / 48) = 24 exactly in float64: cell 24.
+    np.testing.assert_array_equal(cell[: n_rho + 1, 2], np.full(n_rho + 1, 10))  # z 0.25 -> 10
+    # phi = 0 (y = 0, x >= 0) is the edge PI / (2 PI / 96) = 48 exactly in float64: cell 48.
     np.testing.assert_array_equal(cell[: n_rho + 1, 1], np.full(n_rho + 1, n_phi // 2))
-    np.testing.assert_array_equal(cell[n_rho + 1 : -4, 2], [0, 1, 2, 3, 4, 5, 6, 7, 7])
+    np.testing.assert_array_equal(cell[n_rho + 1 : -4, 2], [*range(16), 15])
     np.testing.assert_array_equal(cell[-4:, 1], [n_phi - 1, 0, n_phi - 1, 0])
-    np.testing.assert_array_equal(cell[-4:, 0], [3, 3, n_rho - 1, n_rho - 1])  # 3 m / 0.78125
-    np.testing.assert_array_equal(cell[-4:, 2], [5, 5, 0, n_z - 1])
+    np.testing.assert_array_equal(cell[-4:, 0], [7, 7, n_rho - 1, n_rho - 1])  # 3 m / 0.390625
+    np.testing.assert_array_equal(cell[-4:, 2], [10, 10, 0, n_z - 1])  # z 0 is edge 10
 
 
 def test_out_of_range_points_are_clipped_not_dropped():
@@ -200,16 +200,16 @@ def test_out_of_range_points_are_clipped_not_dropped():
     )
     prepared = prepare_points(pts, config)
     assert prepared.num_points == 3
-    np.testing.assert_array_equal(prepared.cell[:, 0], [63, 6, 6])  # 5 m / 0.78125 = 6.4
-    np.testing.assert_array_equal(prepared.cell[:, 2], [5, 0, 7])
+    np.testing.assert_array_equal(prepared.cell[:, 0], [127, 12, 12])  # 5 m / 0.390625 = 12.8
+    np.testing.assert_array_equal(prepared.cell[:, 2], [10, 0, 15])
     np.testing.assert_allclose(prepared.features[:, 3], [70.0, 5.0, 5.0], rtol=1e-6)
     np.testing.assert_allclose(prepared.features[:, 5], [0.0, -9.0, 8.0], rtol=1e-6)
     # rho - rho_c and z - z_c use the raw value against the border cell's centre.
-    np.testing.assert_allclose(prepared.features[0, 0], 70.0 - 63.5 * 0.78125, rtol=1e-6)
-    np.testing.assert_allclose(prepared.features[1, 2], -9.0 - (-4.5), rtol=1e-6)
-    np.testing.assert_allclose(prepared.features[2, 2], 8.0 - 2.5, rtol=1e-6)
-    np.testing.assert_allclose(prepared.queries[0, 0], (50.0 - CLIP_EPS) / 0.78125, rtol=1e-6)
-    np.testing.assert_allclose(prepared.queries[1:, 2], [0.0, 8.0 - CLIP_EPS], rtol=1e-6)
+    np.testing.assert_allclose(prepared.features[0, 0], 70.0 - 127.5 * 0.390625, rtol=1e-6)
+    np.testing.assert_allclose(prepared.features[1, 2], -9.0 - (-4.75), rtol=1e-6)
+    np.testing.assert_allclose(prepared.features[2, 2], 8.0 - 2.75, rtol=1e-6)
+    np.testing.assert_allclose(prepared.queries[0, 0], (50.0 - CLIP_EPS) / 0.390625, rtol=1e-6)
+    np.testing.assert_allclose(prepared.queries[1:, 2], [0.0, (8.0 - CLIP_EPS) / 0.5], rtol=1e-6)
     np.testing.assert_array_equal(prepared.features[:, 6:], pts[:, [0, 1, 3, 4]])
 
 

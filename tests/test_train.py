@@ -1,5 +1,6 @@
 """Training: schedule, exact resume, DDP equals a single process, learning, evaluation."""
 
+import dataclasses
 import json
 import math
 import os
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from pointocc.cli import main
-from pointocc.data.augment import augment_points
+from pointocc.data.augment import augment_occupancy, augment_points
 from pointocc.data.sources import FolderSource, SourceError, open_source
 from pointocc.model import load_checkpoint
 from pointocc.train import Trainer, TrainSettings, learning_rate
@@ -54,6 +55,45 @@ def test_augmentation_is_a_rigid_xy_transform_with_scale_and_shift():
     ratio = d_out / d_in
     assert 0.95 <= ratio.mean() <= 1.05 and np.ptp(ratio) < 1e-4
     np.testing.assert_allclose(np.diff(out[:, 2]), np.diff(points[:, 2]), atol=1e-4)
+
+
+def _voxel_of(points, config):
+    """The occupancy voxel index of each point (float64: no rounding at the voxel walls)."""
+    lo, hi = np.array(config.occ_range[:3]), np.array(config.occ_range[3:])
+    size = (hi - lo) / np.array(config.occ_size)
+    return np.floor((points[:, :3].astype(np.float64) - lo) / size).astype(np.int64)
+
+
+def test_occupancy_augmentation_keeps_every_point_on_its_labelled_voxel():
+    """Under each grid symmetry a point lands on the voxel holding its old voxel's label, so the
+    points and the ground truth stay aligned; all 8 symmetries occur; other columns unchanged."""
+    config = get_config("nano-occ")
+    frame = open_source("synthetic:1", config)[0]
+    lo, hi = np.array(config.occ_range[:3]), np.array(config.occ_range[3:])
+    inside = np.all((frame.points[:, :3] > lo) & (frame.points[:, :3] < hi), axis=1)
+    points = frame.points[inside]
+    before = frame.occupancy[tuple(_voxel_of(points, config).T)]
+    assert (before != 0).mean() > 0.9  # the test means something: points sit on occupied voxels
+    seen = set()
+    for seed in range(40):
+        out, occ = augment_occupancy(points, frame.occupancy, np.random.default_rng(seed))
+        assert occ.shape == frame.occupancy.shape and occ.flags.c_contiguous
+        assert np.array_equal(np.sort(occ, axis=None), np.sort(frame.occupancy, axis=None))
+        np.testing.assert_array_equal(occ[tuple(_voxel_of(out, config).T)], before)
+        np.testing.assert_array_equal(out[:, 2:], points[:, 2:])
+        seen.add((tuple(np.sign(out[0, :2] * points[0, :2])), abs(out[0, 0]) == abs(points[0, 0])))
+    assert len(seen) == 8
+
+
+def test_occupancy_augmentation_is_refused_where_it_does_not_apply(tmp_path):
+    settings = TrainSettings(iters=1, occ_augment=True)
+    seg = get_config("nano-seg")
+    with pytest.raises(ValueError, match="needs an occupancy config"):
+        Trainer(seg, open_source("synthetic:1", seg), tmp_path, settings, log=lambda s: None)
+    occ = get_config("nano-occ")
+    shifted = dataclasses.replace(occ, occ_range=(-40.0, -51.2, -5.0, 51.2, 51.2, 3.0))
+    with pytest.raises(ValueError, match="square grid centred on the sensor"):
+        Trainer(shifted, [], tmp_path, settings, log=lambda s: None)
 
 
 def _state(path):
