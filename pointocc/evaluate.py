@@ -43,15 +43,21 @@ from .model import PointOcc, occupancy_labels
 
 def predict(model: PointOcc, points: np.ndarray, return_coarse: bool = False):
     """uint8 labels: per point (seg, 1..16) or the dense occupancy grid (occ); for occ with
-    `return_coarse`, also the coarse logits (classes, X/r, Y/r, Z/r) as numpy."""
+    `return_coarse`, also the coarse logits (classes, X/r, Y/r, Z/r) as numpy. The model runs in
+    eval mode (no drop path), whatever its mode, which is restored after."""
     config = model.config
-    with torch.no_grad():
-        prepared = prepare_points(points, config)
-        if config.task == "seg":
-            return labels_from_logits(model.point_logits(prepared).cpu().numpy(), "seg")
-        coarse = model.occupancy_logits(model.tpv(prepared)).cpu()
-        labels = occupancy_labels(coarse, config.occ_coarse_ratio).numpy()
-        return (labels, coarse.numpy()) if return_coarse else labels
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            prepared = prepare_points(points, config)
+            if config.task == "seg":
+                return labels_from_logits(model.point_logits(prepared).cpu().numpy(), "seg")
+            coarse = model.occupancy_logits(model.tpv(prepared)).cpu()
+            labels = occupancy_labels(coarse, config.occ_coarse_ratio).numpy()
+            return (labels, coarse.numpy()) if return_coarse else labels
+    finally:
+        model.train(was_training)
 
 
 def pipeline_predict(pipeline: Pipeline, points: np.ndarray, return_coarse: bool = False):

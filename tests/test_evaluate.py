@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from pointocc.data.types import Frame
-from pointocc.evaluate import coarse_fit_labels, evaluate, training_labels
+from pointocc.evaluate import coarse_fit_labels, evaluate, predict, training_labels
 from pointocc.losses import reduce_labels_2x2x2
 from pointocc.model import PointOcc
 from pointocc_runtime.config import get_config
+from pointocc_runtime.synthetic import toy_sweep
 
 CONFIG = get_config("nano-occ")
 
@@ -115,3 +116,48 @@ def test_the_run_figure_draws_the_training_grid_of_an_occupancy_run():
     lines = {line.get_label(): list(line.get_ydata()) for line in miou_ax.get_lines()}
     assert lines["mIoU, training grid"] == pytest.approx([30.0, 60.0])
     assert lines["mIoU"] == pytest.approx([10.0, 20.0])
+
+
+def test_predict_runs_a_training_mode_model_in_eval_mode_and_restores_its_mode():
+    """A checkpoint loads in training mode, where drop path is random: `predict` must not be."""
+    torch.manual_seed(0)
+    model = PointOcc(get_config("nano-seg")).train()
+    points = toy_sweep(3000, seed=0)
+    first, second = predict(model, points), predict(model, points)
+    assert model.training
+    reference = predict(model.eval(), points)
+    np.testing.assert_array_equal(first, reference)
+    np.testing.assert_array_equal(second, reference)
+
+
+def test_seen_voxels_splits_occupied_voxels_by_the_points_that_hit_them():
+    """benchmarks/seen_voxels.py: the ground truth as prediction is right everywhere, an empty
+    prediction is empty everywhere, and the seen voxels are those holding an in-range point."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from seen_voxels import seen_mask, summary, tally
+
+    from pointocc.data.sources import open_source
+
+    config = get_config("nano-occ")
+    source = open_source("synthetic:1", config, "val")
+    frame = source[0]
+    mask = seen_mask(frame.points, config)
+    lo, hi = np.array(config.occ_range[:3]), np.array(config.occ_range[3:])
+    xyz = frame.points[:, :3].astype(np.float64)
+    xyz = xyz[np.all((xyz >= lo) & (xyz < hi), axis=1)]
+    voxel = np.floor((xyz - lo) / ((hi - lo) / np.array(config.occ_size))).astype(int)
+    expected = np.zeros(config.occ_size, bool)
+    expected[tuple(voxel.T)] = True
+    np.testing.assert_array_equal(mask, expected)
+    occupied = (frame.occupancy != 0) & (frame.occupancy != 255)
+    assert 0 < (mask & occupied).sum() < occupied.sum()
+    right = summary(tally(source, config, lambda f: f.occupancy), config.class_names)
+    empty = summary(tally(source, config, lambda f: np.zeros_like(f.occupancy)), config.class_names)
+    for part in ("seen", "unseen"):
+        assert right[part]["voxels"] == empty[part]["voxels"] > 0
+        assert right[part]["right_class"] == 1.0 and right[part]["predicted_empty"] == 0.0
+        assert empty[part]["right_class"] == 0.0 and empty[part]["predicted_empty"] == 1.0
+    assert right["seen"]["voxels"] == (mask & occupied).sum()
