@@ -98,9 +98,6 @@ def evaluate(
     module docstring)."""
     config = model.config
     onnx = isinstance(model, Pipeline)
-    was_training = False if onnx else model.training
-    if not onnx:
-        model.eval()
     occ = config.task == "occ"
     run = pipeline_predict if onnx else predict
     cm = ConfusionMatrix(config.num_classes)
@@ -127,8 +124,6 @@ def evaluate(
         if on_frame is not None:
             on_frame(frame, pred)
         log(f"  eval {i + 1}/{len(source)}")
-    if not onnx:
-        model.train(was_training)
     if occ:
         result = openoccupancy_metrics(cm)
         result["training_grid"] = _grid_summary(openoccupancy_metrics(cm_train))
