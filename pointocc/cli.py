@@ -345,7 +345,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         model = load_checkpoint(args.checkpoint).eval()
     from .progress import progress_log
 
-    source = open_source(args.data, model.config, "val")
+    if args.split != "val" and args.data.startswith("folder:"):
+        raise ValueError(f"--split {args.split}: a folder:PATH source has no splits; give the "
+                         "frames to score as its GLOB instead")  # fmt: skip
+    source = open_source(args.data, model.config, args.split)
     on_frame = _frame_renderer(args.render_dir, model.config) if args.render_dir else None
     with _progress(args, "eval", len(source)) as bar:
         log = progress_log(bar, args.json, notes=False)
@@ -353,6 +356,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.save:
         save_json(result, args.save)
     doc = eval_document(result, model.config.task)
+    doc["split"] = args.split
     if args.model:
         doc["runtime"] = model.describe()
     print(json.dumps(doc, indent=2) if args.json else format_table(result))
@@ -655,6 +659,12 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--checkpoint", help="a PyTorch checkpoint (`pointocc train`)")
     which.add_argument("--model", help="an exported model directory (its ONNX pipeline)")
     p.add_argument("--data", required=True, help=f"evaluation source: {sources}")
+    p.add_argument(
+        "--split", choices=("val", "train"), default="val",
+        help="the source's split: val (default: held-out scenes, synthetic seeds from "
+        "1,000,000) or train (the scenes `pointocc train` fits; scoring both tells "
+        "underfitting from overfitting)",
+    )  # fmt: skip
     p.add_argument("--save", default=None, help="write the full result as JSON here")
     p.add_argument(
         "--render-dir", default=None, metavar="DIR",

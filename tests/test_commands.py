@@ -404,6 +404,9 @@ def test_eval_of_a_model_directory_equals_eval_of_its_checkpoint(tmp_path, capsy
     rc, _, err = run_main(["eval", "--checkpoint", ckpt, "--data", "synthetic:2", "--provider",
                            "openvino"])  # fmt: skip
     assert rc == 2 and "choose how an exported --model runs" in error_line(err, "eval")
+    rc, _, err = run_main(["eval", "--checkpoint", ckpt, "--data", f"folder:{tmp_path}",
+                           "--split", "train"])  # fmt: skip
+    assert rc == 2 and "folder:PATH source has no splits" in error_line(err, "eval")
 
 
 # -- errors --------------------------------------------------------------------------------------

@@ -183,11 +183,22 @@ def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, cap
     assert main(["eval", "--checkpoint", str(out / "last.pt"), "--data", "synthetic:1",
                  "--json"]) == 0  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc) == {"task", "miou", "iou", "geometry_iou", "training_grid"}
-    assert doc["task"] == "occ" and len(doc["iou"]) == 16
+    assert set(doc) == {"task", "miou", "iou", "geometry_iou", "training_grid", "split"}
+    assert doc["task"] == "occ" and len(doc["iou"]) == 16 and doc["split"] == "val"
     assert 0 <= doc["geometry_iou"] <= 1
     assert set(doc["training_grid"]) == {"miou", "geometry_iou", "iou"}
     assert all(v is None or 0 <= v <= 1 for v in doc["iou"].values())
+
+    # --split train scores the training seeds (scene 0), not the held-out ones
+    from pointocc.data.sources import SyntheticSource
+    from pointocc.evaluate import evaluate
+
+    assert main(["eval", "--checkpoint", str(out / "last.pt"), "--data", "synthetic:1",
+                 "--split", "train", "--json"]) == 0  # fmt: skip
+    train_doc = json.loads(capsys.readouterr().out)
+    assert train_doc["split"] == "train"
+    on_seed_0 = evaluate(model, SyntheticSource(model.config, 1, first_seed=0))
+    assert train_doc["geometry_iou"] == on_seed_0["geometry_iou"] != doc["geometry_iou"]
 
     # the trained checkpoint exports, and the ONNX pipeline gives PyTorch's labels
     from pointocc.evaluate import predict
