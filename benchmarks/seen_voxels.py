@@ -78,8 +78,15 @@ def main(argv: list[str] | None = None) -> int:
     which.add_argument("--checkpoint", help="an occupancy checkpoint (`pointocc train`)")
     which.add_argument("--config", help="a preset, with --perfect-fit")
     p.add_argument("--data", default="synthetic:8", help="a source with occupancy labels")
-    p.add_argument("--split", default="val", help="the source's split (synthetic: val seeds)")
-    p.add_argument("--perfect-fit", action="store_true", help="score the training grid's fit")
+    p.add_argument(
+        "--split", choices=("val", "train"), default="val",
+        help="the source's split: val (held-out scenes) or train (the scenes a run fitted)",
+    )  # fmt: skip
+    p.add_argument(
+        "--perfect-fit", action="store_true",
+        help="score a perfect fit of the training grid instead of a model (with --checkpoint, "
+        "only its config is read)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.config and not args.perfect_fit:
