@@ -4,7 +4,9 @@
 
 Every graph gets the inputs of one real frame (the CPU pipeline's own intermediate results); the
 placements (onnxruntime's CPU provider fp32, OpenVINO fp32, OpenVINO bf16, and whatever
-`--placements` names) run it alternately in one process, so they see the same machine state.
+`--placements` names), each in the form of the graph it runs in a pipeline (`FORM`: the heads'
+one-Softplus form on OpenVINO), run it alternately in one process, so they see the same
+machine state.
 Heads are timed per call on one full chunk and scaled to the frame's number of calls. Reports
 the median ms per frame, the ratio to the CPU provider and the largest difference from the CPU
 provider's output relative to its largest value. This is the measurement behind
@@ -23,7 +25,7 @@ import numpy as np
 from pointocc_runtime import Pipeline, read_points
 from pointocc_runtime.config import PLANES
 from pointocc_runtime.pipeline import ARENA, projector_feed
-from pointocc_runtime.providers import Placement, ProviderError, check_available
+from pointocc_runtime.providers import Placement, ProviderError, check_available, graph_forms
 from pointocc_runtime.sampling import point_tables
 from pointocc_runtime.session import GraphSession
 
@@ -76,10 +78,18 @@ def main() -> int:
     feeds = frame_feeds(pipeline, read_points(args.points))
     doc = {"model": args.model, "points": args.points, "runs": args.runs, "graphs": {}}
     for graph, (feed, calls) in feeds.items():
-        path, contract = pipeline.model.graph_path(graph), pipeline.model.contracts[graph]
-        sessions = {
-            p.key: GraphSession(path, contract, args.threads, p, ARENA[graph]) for p in placements
+        contract = pipeline.model.contracts[graph]
+        # each provider runs the form of the graph it would run in a pipeline (`FORM`)
+        forms = {
+            p.key: graph_forms({graph: p}, pipeline.model.forms).get(graph) for p in placements
         }
+        sessions = {
+            p.key: GraphSession(
+                pipeline.model.graph_path(graph, forms[p.key]), contract, args.threads, p,
+                ARENA[graph],
+            )
+            for p in placements
+        }  # fmt: skip
         outputs = {k: s.run(feed) for k, s in sessions.items()}  # warm-up, and the outputs
         times: dict[str, list[float]] = {k: [] for k in sessions}
         for _ in range(args.runs):
@@ -96,7 +106,7 @@ def main() -> int:
                 for a, b in zip(outputs[k], ref)
             )
             med = statistics.median(times[k])
-            row[k] = {"median_ms": med, "max_rel_vs_cpu": rel}
+            row[k] = {"median_ms": med, "max_rel_vs_cpu": rel, "form": forms[k]}
         for k in row:
             row[k]["speedup_vs_cpu"] = row[ref_key]["median_ms"] / row[k]["median_ms"]
         doc["graphs"][graph] = {"calls_per_frame": calls, **row}

@@ -29,9 +29,12 @@ from pointocc_runtime.config import PLANES, PointOccConfig
 from pointocc_runtime.contract import (
     DEFAULT_CHUNK,
     DEFAULT_GRID_CHUNK,
+    FORMS,
     NORM_WIDTHS,
     SPLIT_GRAPHS,
     contracts,
+    form_file,
+    form_key,
     graph_names,
 )
 from pointocc_runtime.model_dir import (
@@ -188,22 +191,26 @@ def _export_into(
         "pointocc.config": config.to_json(),
     }
     report: dict[str, dict[str, Any]] = {}
-    for name in names:
+    # every graph, then the heads' other forms (the same contract and example, another file)
+    forms = [(g, f) for g in graph_names(config) for f in FORMS.get(g, ())]
+    files = [(name, name, cons[name].file) for name in names]
+    files += [(form_key(g, f), g, form_file(g, f)) for g, f in forms]
+    for key, name, file in files:
         contract = cons[name]
-        log(f"exporting {contract.file} ...")
+        log(f"exporting {file} ...")
         t0 = time.perf_counter()
         onx = export_graph(
-            graphs[name], contract, examples[name], opset, {**metadata, "pointocc.graph": name}
+            graphs[key], contract, examples[name], opset, {**metadata, "pointocc.graph": key}
         )
         check_graph(onx, contract)
-        path = tmp / contract.file
+        path = tmp / file
         onnx.save(onx, str(path))
         if name in QUANTISED_GRAPHS[precision]:
             del onx
             quantise_graph(path, precision)
             onx = onnx.load(str(path))
             check_graph(onx, contract)
-        report[name] = {
+        report[key] = {
             "seconds": time.perf_counter() - t0,
             "bytes": path.stat().st_size,
             "nodes": len(onx.graph.node),
@@ -229,6 +236,9 @@ def _export_into(
             for name in names
         },
     }
+    for g, f in forms:
+        entry = {"file": form_file(g, f), "sha256": sha256_file(tmp / form_file(g, f))}
+        manifest["graphs"][g].setdefault("forms", {})[f] = entry
     _write_json(tmp / MANIFEST, manifest)
 
     log(f"parity against PyTorch on a {len(points):,}-point sweep ...")
@@ -236,14 +246,14 @@ def _export_into(
     doc = graph_parity(pipeline, torch_reference(model, points, chunk))
     manifest["parity"] = {"points": int(len(points)), **doc}
     manifest["export"] = {
-        name: {**r, "max_abs": doc["graphs"][name]["max_abs"]} for name, r in report.items()
+        key: {**r, "max_abs": doc["graphs"][key]["max_abs"]} for key, r in report.items()
     }
     manifest["export_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     _write_json(tmp / MANIFEST, manifest)
-    for name in names:
-        r = manifest["export"][name]
+    for key, _, file in files:
+        r = manifest["export"][key]
         log(
-            f"  {cons[name].file:<20} {r['bytes'] / 1e6:8.1f} MB {r['nodes']:6d} nodes  "
+            f"  {file:<24} {r['bytes'] / 1e6:8.1f} MB {r['nodes']:6d} nodes  "
             f"max abs diff {r['max_abs']:.2e}  ({r['seconds']:.1f} s)"
         )
     return manifest

@@ -13,6 +13,7 @@ import warnings
 
 import onnx
 import torch
+from onnxscript import opset18 as op
 from torch import Tensor, nn
 
 from pointocc_runtime.contract import GraphContract
@@ -33,6 +34,20 @@ def dynamic_shapes(contract: GraphContract) -> tuple[tuple[dict[int, object], ..
             for spec in contract.inputs
         ),
     )
+
+
+def bare_softplus(x, beta: float = 1.0, threshold: float = 20.0):
+    """aten.softplus as one ONNX Softplus: torch's threshold (x itself above 20) is dropped, the
+    two differ there by under 2e-9 relative; torch's own lowering adds a Greater and a Where,
+    two more passes over every value (the heads' "native" form; OpenVINO 0.5 s slower on the
+    occ grid head with them)."""
+    if beta != 1.0:
+        raise NotImplementedError(f"softplus with beta {beta} (the graphs use beta 1)")
+    return op.Softplus(x)
+
+
+#: The exporter's translations of aten operators that differ from torch.onnx's own.
+TRANSLATIONS = {torch.ops.aten.softplus.default: bare_softplus}
 
 
 class Flat(nn.Module):
@@ -88,6 +103,7 @@ def export_graph(
             dynamic_shapes=dynamic_shapes(contract) if contract.dynamic_axes else None,
             optimize=True,
             verbose=False,
+            custom_translation_table=TRANSLATIONS,
         )
     model = program.model_proto
     del model.metadata_props[:]

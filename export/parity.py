@@ -22,7 +22,7 @@ import torch
 
 from pointocc.model import PointOcc, occupancy_labels, projector_inputs
 from pointocc_runtime.config import PLANES
-from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, NORM_WIDTHS, contracts
+from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, NORM_WIDTHS, contracts, form_key
 from pointocc_runtime.pipeline import Pipeline, labels_from_logits, projector_feed
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import grid_tables, point_tables
@@ -153,16 +153,25 @@ def graph_parity(pipeline: Pipeline, ref: dict[str, Any]) -> dict[str, Any]:
     rows = s["backbone"].run(dict(zip(PLANES, ref["planes"])))
     for a, (name, b) in zip(rows, ref["rows"].items()):
         outputs[f"backbone.{name}"] = compare(a, b)
-    logits = pipeline.query(ref["rows"], ref["prepared"].queries)
-    outputs["head.logits"] = compare(logits, ref["point_deployed"])
+    names = ["projector", "backbone"]
+    heads = {
+        "head": lambda: compare(
+            pipeline.query(ref["rows"], ref["prepared"].queries), ref["point_deployed"]
+        ),
+    }
     rewrite = [compare(ref["point_deployed"], ref["point_logits"])]
-    names = ["projector", "backbone", "head"]
     if pipeline.config.task == "occ":
-        outputs["grid_head.logits"] = compare(
+        heads["grid_head"] = lambda: compare(
             pipeline.grid_logits(ref["rows"]), ref["grid_deployed"]
         )
         rewrite.append(compare(ref["grid_deployed"], ref["logits"]))
-        names.append("grid_head")
+    for g, measure in heads.items():  # every form the directory holds, on the same provider
+        chosen = pipeline.forms.get(g)
+        for form in (None, *pipeline.model.forms.get(g, ())):
+            pipeline.use_form(g, form)
+            outputs[f"{form_key(g, form)}.logits"] = measure()
+            names.append(form_key(g, form))
+        pipeline.use_form(g, chosen)
     split = []
     if pipeline.model.split:
         for g, feed in ref["split"]["feeds"].items():
@@ -175,7 +184,8 @@ def graph_parity(pipeline: Pipeline, ref: dict[str, Any]) -> dict[str, Any]:
         chunk = split_chunk(prepared.num_points)
         got = split_planes(pipeline.run_graph, prepared, pipeline.config, chunk)
         split = [compare(a, b) for a, b in zip(got, ref["planes"])]
-    graphs = {g: worst([v for k, v in outputs.items() if k.startswith(g + ".")]) for g in names}
+    # outputs are named graph.output ("grid_head.native.logits": graph grid_head.native)
+    graphs = {g: worst([v for k, v in outputs.items() if k.rsplit(".", 1)[0] == g]) for g in names}
     doc = {"graphs": graphs, "outputs": outputs, "rewrite": worst(rewrite)}
     if split:  # the split projector's planes against the whole-sweep projector's, in PyTorch
         doc["split_projector"] = worst(split)
@@ -236,7 +246,7 @@ def parity(
             and agreement >= MIN_LABEL_AGREEMENT
         )
     else:
-        exact = [g for g in doc["graphs"] if g not in reduced]
+        exact = [g for g in doc["graphs"] if g.split(".")[0] not in reduced]  # forms too
         passed = (
             all(doc["graphs"][g]["max_rel"] <= MAX_REL for g in exact)
             and agreement >= REDUCED_MIN_LABEL_AGREEMENT
@@ -265,14 +275,14 @@ def _bar(precision: str) -> str:
 
 
 def format_parity(doc: dict[str, Any]) -> str:
-    lines = [f"{'graph.output':<22} {'max_abs':>10} {'max_rel':>10} {'cosine':>12}"]
+    lines = [f"{'graph.output':<30} {'max_abs':>10} {'max_rel':>10} {'cosine':>12}"]
     for name, s in doc["outputs"].items():
-        lines.append(f"{name:<22} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
+        lines.append(f"{name:<30} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
     for name in ("rewrite", "split_projector", "end_to_end"):
         if name not in doc:
             continue
         s = doc[name]
-        lines.append(f"{name:<22} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
+        lines.append(f"{name:<30} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
     lines.append("")
     lines.append(
         f"label agreement {doc['label_agreement'] * 100:.4f}%   deterministic "

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from pointocc_runtime.contract import form_key
 from pointocc_runtime.model_dir import MANIFEST, read_model_dir, sha256_file
 
 #: Where the exporter's own parity check runs (`pointocc_export.exporter`: Pipeline.from_dir
@@ -24,14 +25,18 @@ def model_card(path: str | Path) -> dict[str, Any]:
     m = model.manifest
     files = {}
     for name, graph in m["graphs"].items():
-        file = model.path / graph["file"]
-        digest = sha256_file(file)
-        files[graph["file"]] = {
-            "graph": name,
-            "bytes": file.stat().st_size,
-            "sha256": digest,
-            "matches_manifest": digest == graph["sha256"],
-        }
+        # the graph's file, then those of its other forms ("grid_head.native")
+        entries = [(name, graph)]
+        entries += [(form_key(name, f), graph["forms"][f]) for f in model.forms.get(name, ())]
+        for key, entry in entries:
+            file = model.path / entry["file"]
+            digest = sha256_file(file)
+            files[entry["file"]] = {
+                "graph": key,
+                "bytes": file.stat().st_size,
+                "sha256": digest,
+                "matches_manifest": digest == entry["sha256"],
+            }
     manifest = model.path / MANIFEST
     files[MANIFEST] = {"bytes": manifest.stat().st_size, "sha256": sha256_file(manifest)}
     cfg = model.config
@@ -93,5 +98,5 @@ def format_card(card: dict[str, Any]) -> str:
     lines.append("files")
     for name, f in card["files"].items():
         ok = "" if f.get("matches_manifest", True) else "  MISMATCH: differs from the manifest"
-        lines.append(f"  {name:<16} {f['bytes']:>12,} B  sha256 {f['sha256']}{ok}")
+        lines.append(f"  {name:<22} {f['bytes']:>12,} B  sha256 {f['sha256']}{ok}")
     return "\n".join(lines)

@@ -15,6 +15,7 @@ Graphs (R_p = rows of plane p after the neck, U/2 * V/2; H = the head's hidden w
     grid_head  occupancy models only: tpv_hw, grid_table, hw_index / hw_weight [G, 9],
                side_index / side_weight [G, 4] (G columns of the coarse grid)
                -> logits [G, Z, classes]     (G dynamic, or fixed in the static variant)
+    head.native, grid_head.native: the same contracts, softplus as one ONNX operator (`FORMS`)
 
 The split projector (`SPLIT_GRAPHS`: the projector's function over chunks of n points, for sweeps
 too large to hold at once; `pointocc_runtime.split`):
@@ -46,6 +47,22 @@ SPLIT_GRAPHS = (
     "planes",
 )
 FILES = {g: f"{g}.onnx" for g in GRAPHS + SPLIT_GRAPHS}
+#: Other forms of a graph, each the same contract and function in another file: the heads'
+#: "native" form computes softplus as one ONNX Softplus instead of relu(x) - log(sigmoid(|x|))
+#: (`pointocc.model.deploy.head.SOFTPLUS_FORMS`). Which form runs where is measured per provider
+#: (`providers.FORM`); directories exported before forms existed hold the default form only.
+FORMS: dict[str, tuple[str, ...]] = {"head": ("native",), "grid_head": ("native",)}
+
+
+def form_key(graph: str, form: str | None) -> str:
+    """The name of a graph's form ("grid_head.native"; the graph's own name for its default)."""
+    return f"{graph}.{form}" if form else graph
+
+
+def form_file(graph: str, form: str | None) -> str:
+    """The file of a graph's form: "grid_head.native.onnx" (the default form: FILES)."""
+    return f"{form_key(graph, form)}.onnx" if form else FILES[graph]
+
 
 Shape = tuple[int | str, ...]
 

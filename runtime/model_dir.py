@@ -1,6 +1,7 @@
 """The model directory: projector.onnx, backbone.onnx, head.onnx, grid_head.onnx (occupancy
 models), the split projector's point_stats0..3.onnx, point_features.onnx and planes.onnx
-(optional: earlier exports lack them) and manifest.json.
+(optional: earlier exports lack them), the heads' other forms head.native.onnx and
+grid_head.native.onnx (`contract.FORMS`; optional likewise) and manifest.json.
 
 manifest.json holds the format version, the toolkit version, the full config, the opset, every
 graph's contract (names, dtypes, shapes) and sha256, the class names and colours, the query chunk,
@@ -12,12 +13,21 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .config import ConfigError, PointOccConfig
-from .contract import FILES, SPLIT_GRAPHS, GraphContract, TensorSpec, contracts, graph_names
+from .contract import (
+    FILES,
+    FORMS,
+    SPLIT_GRAPHS,
+    GraphContract,
+    TensorSpec,
+    contracts,
+    form_file,
+    graph_names,
+)
 
 MANIFEST = "manifest.json"
 FORMAT = "pointocc-model"
@@ -50,6 +60,8 @@ class ModelDir:
     manifest: dict[str, Any]
     config: PointOccConfig
     contracts: dict[str, GraphContract]
+    #: {graph: the other forms the directory holds (`contract.FORMS`)}; only graphs with some.
+    forms: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
     def query_chunk(self) -> int:
@@ -73,8 +85,16 @@ class ModelDir:
         """The directory holds the split projector (`SPLIT_GRAPHS`; exports before it do not)."""
         return all(g in self.contracts for g in SPLIT_GRAPHS)
 
-    def graph_path(self, name: str) -> Path:
-        return self.path / self.contracts[name].file
+    def graph_path(self, name: str, form: str | None = None) -> Path:
+        """The file of a graph, or of one of its other forms."""
+        if form is None:
+            return self.path / self.contracts[name].file
+        if form not in self.forms.get(name, ()):
+            raise ModelDirError(
+                f"{self.path} holds no {form!r} form of {name} (it has "
+                f"{list(self.forms.get(name, ())) or 'none'}); re-export the model"
+            )
+        return self.path / form_file(name, form)
 
 
 #: Top-level manifest fields the runtime reads, with their JSON types.
@@ -233,7 +253,45 @@ def read_model_dir(path: str | Path, verify: bool = True, unfinished: bool = Fal
                 "damaged after export; re-export or restore it"
             )
     check_contracts(contracts, config, manifest, manifest_path)
-    return ModelDir(path, manifest, config, contracts)
+    forms = {
+        name: held_forms(path, manifest_path, name, manifest["graphs"][name], verify)
+        for name in names
+    }
+    return ModelDir(path, manifest, config, contracts, {g: f for g, f in forms.items() if f})
+
+
+def held_forms(
+    path: Path, manifest_path: Path, name: str, entry: dict[str, Any], verify: bool
+) -> tuple[str, ...]:
+    """The other forms of one graph that the manifest lists (forms this runtime does not know
+    are not used), each file present and, with `verify`, matching its sha256."""
+    listed = entry.get("forms", {})
+    if not isinstance(listed, dict):
+        raise ModelDirError(
+            f"{manifest_path}: graphs[{name!r}]['forms'] is {_type_name(listed)}, expected an "
+            "object; re-export the model"
+        )
+    held = []
+    for form in FORMS.get(name, ()):
+        if form not in listed:
+            continue
+        where = f"graphs[{name!r}]['forms'][{form!r}]"
+        problems = _field_problems(where, listed[form], {"file": str, "sha256": str})
+        if not problems and listed[form]["file"] != form_file(name, form):
+            problems = [f"{where} names the file {listed[form]['file']!r}, expected "
+                        f"{form_file(name, form)!r}"]  # fmt: skip
+        if problems:
+            raise ModelDirError(f"{manifest_path}: {problems[0]}; re-export the model")
+        file = path / listed[form]["file"]
+        if not file.is_file():
+            raise ModelDirError(f"{file} is missing from the model directory; re-export")
+        if verify and sha256_file(file) != listed[form]["sha256"]:
+            raise ModelDirError(
+                f"{file.name} does not match its sha256 in {MANIFEST}: the file was changed or "
+                "damaged after export; re-export or restore it"
+            )
+        held.append(form)
+    return tuple(held)
 
 
 def check_contracts(

@@ -19,7 +19,7 @@ from .contract import SPLIT_GRAPHS, GraphContract
 from .model_dir import ModelDir, ModelDirError, read_model_dir
 from .pooling import FIXED_TREE_POINTS
 from .preprocess import DEFAULT_BOUNDS, PointBounds, PreparedPoints, drop_invalid, prepare_points
-from .providers import resolve_placement, versions
+from .providers import graph_forms, resolve_placement, versions
 from .sampling import GridTables, grid_tables, point_tables
 from .session import GraphSession
 from .split import POINT_CHUNK, SPLIT_ABOVE, split_planes
@@ -165,6 +165,8 @@ class Pipeline:
         self.threads = check_threads(threads)
         self.config: PointOccConfig = model.config
         self.placement = resolve_placement(provider, precision, tuple(model.contracts))
+        #: {graph: the other form it runs in (`contract.FORMS`)}; absent: its default form
+        self.forms = graph_forms(self.placement, model.forms)
         # the split projector's sessions open on first use (`run_graph`)
         self.sessions = {
             name: self._open(name) for name in model.contracts if name not in SPLIT_GRAPHS
@@ -179,8 +181,20 @@ class Pipeline:
 
     def _open(self, name: str) -> GraphSession:
         contract = self.model.contracts[name]
-        path = self.model.graph_path(name)
+        path = self.model.graph_path(name, self.forms.get(name))
         return GraphSession(path, contract, self.threads, self.placement[name], ARENA[name])
+
+    def use_form(self, graph: str, form: str | None) -> None:
+        """Run `graph` in another form of it from now on (None: its default form), on the same
+        provider; the parity check proves every form this way."""
+        self.model.graph_path(graph, form)  # refuses a form the directory lacks
+        if form is None:
+            self.forms.pop(graph, None)
+        else:
+            self.forms[graph] = form
+        if graph in self.sessions:
+            del self.sessions[graph]
+            self.sessions[graph] = self._open(graph)
 
     def run_graph(self, name: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Run one graph (its session opened on first use) on {input name: array}."""
@@ -207,7 +221,7 @@ class Pipeline:
         the model directory's own precision, and the versions of onnxruntime and its plugins."""
         return {
             "graphs": {
-                g: {"provider": p.provider, "precision": p.precision}
+                g: {"provider": p.provider, "precision": p.precision, "form": self.forms.get(g)}
                 for g, p in self.placement.items()
             },
             "model_precision": self.model.precision,

@@ -46,20 +46,32 @@ ORT_NAMES = {
 }
 #: The graphs a provider name alone places on it, per precision: where it measured faster than the
 #: CPU provider (`python benchmarks/providers.py`; docs/performance.md). Every other graph stays on
-#: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.30-1.42x / 3.97-4.22x,
-#: projector 1.08-1.24x / 2.15-3.09x; the point head (0.99x / 1.27x) and the grid head (0.75x /
-#: 0.67x) stay on cpu, and so does the fp32 projector, whose small gain costs 1.26 GB of peak
-#: memory on `occ` (3.68 GB instead of 2.42 GB; 2.73 GB in bf16). CUDA and TensorRT are
-#: unmeasured: every graph they can hold.
+#: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.37-1.49x / 4.24-4.76x,
+#: projector 1.12-1.89x / 2.14-3.91x, the heads in their native form (`FORM`): point head 1.12x /
+#: 1.53x, grid head 1.33x / 0.87x (so with bf16 it runs at fp32, `FP32_ON`). The fp32 projector
+#: stays on cpu: its gain costs 1.26 GB of peak memory on `occ` (3.68 GB instead of 2.42 GB;
+#: 2.73 GB in bf16). CUDA and TensorRT are unmeasured: every graph they can hold.
 ALL_GRAPHS = ("projector", "backbone", "head", "grid_head")
 PREFERRED = {
     ("cpu", "fp32"): ALL_GRAPHS,
-    ("openvino", "fp32"): ("backbone",),
-    ("openvino", "bf16"): ("projector", "backbone"),
+    ("openvino", "fp32"): ("backbone", "head", "grid_head"),
+    ("openvino", "bf16"): ("projector", "backbone", "head", "grid_head"),
     ("cuda", "fp32"): ALL_GRAPHS,
     ("tensorrt", "fp32"): ALL_GRAPHS,
     ("tensorrt", "fp16"): ALL_GRAPHS,
 }
+#: The form of a graph each provider runs where the model directory holds it
+#: (`contract.FORMS`): OpenVINO runs the heads' one-operator softplus as one fused kernel, the
+#: occ grid head 1.7x faster than in the default form's five operators (whose Log it runs at
+#: 6.5 ns a value, against 1.0-1.3 for its Softplus), which onnxruntime's CPU kernels run 2x
+#: faster than the one Softplus (10.5 ns a value; docs/performance.md). Unmeasured providers
+#: run the default form.
+FORM = {"openvino": "native"}
+#: Graphs a provider name alone places on that provider at fp32 although a reduced precision
+#: was asked, because the reduced precision measured slower there than fp32 on the same
+#: provider: OpenVINO's bf16 grid head (0.87x the CPU provider's fp32) against its fp32 one
+#: (1.33x). A graph=provider spec applies the asked precision to every graph it places.
+FP32_ON = {("openvino", "bf16"): ("grid_head",)}
 #: What to install for each provider.
 INSTALL = {
     "openvino": "pip install 'pointocc[openvino]' (the onnxruntime-ep-openvino plugin)",
@@ -155,13 +167,17 @@ def resolve_placement(
     spec: str | dict[str, str] | None, precision: str | None, graphs: tuple[str, ...]
 ) -> dict[str, Placement]:
     """{graph: Placement}: providers from the spec; `precision` (None: fp32) applies to every graph
-    whose provider runs it, the others stay fp32. A reduced precision that no graph's provider
-    runs is an error, never ignored."""
+    whose provider runs it, the others stay fp32 (and, for a provider name alone, the graphs
+    `FP32_ON` lists, where the reduced precision measured slower). A reduced precision that no
+    graph's provider runs is an error, never ignored."""
     precision = precision or "fp32"
     names = parse_placement(spec, graphs, precision)
+    alone = isinstance(spec, str) and spec.strip() in PROVIDERS  # a provider name alone
     out = {}
     for graph, name in names.items():
         p = precision if precision in PRECISIONS[name] else "fp32"
+        if alone and graph in FP32_ON.get((name, precision), ()):
+            p = "fp32"
         out[graph] = Placement(name, p)
     if precision != "fp32" and all(pl.precision == "fp32" for pl in out.values()):
         Placement(next(iter(names.values()), "cpu"), precision)  # raises with the reason
@@ -262,6 +278,18 @@ def check_session(session: ort.InferenceSession, placement: Placement, graph: st
         )
 
 
+def graph_forms(
+    placements: dict[str, Placement], held: dict[str, tuple[str, ...]]
+) -> dict[str, str]:
+    """{graph: the other form it runs in}: its provider's `FORM`, where the model directory
+    holds that form of it (`held`, `ModelDir.forms`); every other graph runs its default form."""
+    return {
+        g: FORM[p.provider]
+        for g, p in placements.items()
+        if FORM.get(p.provider) in held.get(g, ())
+    }
+
+
 def versions(placements: dict[str, Placement]) -> dict[str, str]:
     """onnxruntime's version and that of every provider plugin in use."""
     out = {"onnxruntime": ort.__version__}
@@ -273,6 +301,8 @@ def versions(placements: dict[str, Placement]) -> dict[str, str]:
 
 
 __all__ = [
+    "FORM",
+    "FP32_ON",
     "INSTALL",
     "PRECISIONS",
     "PREFERRED",
@@ -281,6 +311,7 @@ __all__ = [
     "ProviderError",
     "check_available",
     "check_session",
+    "graph_forms",
     "parse_placement",
     "resolve_placement",
     "session_setup",

@@ -136,8 +136,10 @@ def test_info_model_prints_the_card_with_file_hashes(capsys, exported):
     assert card["checked_on"][0]["provider"] == "cpu"
     split = {"point_features.onnx", "planes.onnx", *(f"point_stats{i}.onnx" for i in range(4))}
     assert set(card["files"]) == {
-        "projector.onnx", "backbone.onnx", "head.onnx", "grid_head.onnx", "manifest.json", *split
+        "projector.onnx", "backbone.onnx", "head.onnx", "grid_head.onnx", "manifest.json", *split,
+        "head.native.onnx", "grid_head.native.onnx",
     }  # fmt: skip
+    assert card["files"]["grid_head.native.onnx"]["graph"] == "grid_head.native"
     for name, f in card["files"].items():
         assert f["sha256"] == sha256_file(model_dir / name)
         assert f.get("matches_manifest", True) is True

@@ -20,13 +20,16 @@ import pytest
 from conftest import shared_file
 
 from pointocc.cli import main
+from pointocc_runtime.model_dir import ModelDirError, read_model_dir
 from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.synthetic import toy_sweep
 
 CORE_GRAPHS = ("projector", "backbone", "head")
 #: The split projector's graphs, in export order.
 SPLIT = (*(f"point_stats{i}" for i in range(4)), "point_features", "planes")
-GRAPH_FILES = tuple(f"{g}.onnx" for g in CORE_GRAPHS + SPLIT)
+#: The heads' other forms, exported last (`contract.FORMS`).
+FORM_GRAPHS = ("head.native",)
+GRAPH_FILES = tuple(f"{g}.onnx" for g in CORE_GRAPHS + SPLIT + FORM_GRAPHS)
 MODEL_FILES = {*GRAPH_FILES, "manifest.json"}
 SEG_STAGES = {"preprocess", "projector", "backbone", "head"}
 OCC_STAGES = SEG_STAGES | {"upsample"}
@@ -147,12 +150,12 @@ def test_export_prints_one_line_per_graph_with_size_nodes_and_difference(seg_exp
     assert rc == 0
     manifest = json.loads((out / "manifest.json").read_text())
     pattern = re.compile(
-        r"^\s*(\w+\.onnx)\s+([\d.]+) MB\s+(\d+) nodes\s+max abs diff ([-+\d.e]+)", re.M
+        r"^\s*([\w.]+\.onnx)\s+([\d.]+) MB\s+(\d+) nodes\s+max abs diff ([-+\d.e]+)", re.M
     )
     rows = pattern.findall(stdout)
     assert [r[0] for r in rows] == list(GRAPH_FILES), stdout
     assert sum("max abs diff" in line for line in stdout.splitlines()) == len(GRAPH_FILES)
-    for (file, mb, nodes, diff), name in zip(rows, CORE_GRAPHS + SPLIT):
+    for (file, mb, nodes, diff), name in zip(rows, CORE_GRAPHS + SPLIT + FORM_GRAPHS):
         assert float(mb) == pytest.approx((out / file).stat().st_size / 1e6, abs=0.051)
         assert int(nodes) == manifest["export"][name]["nodes"] > 0
         assert float(diff) == pytest.approx(manifest["export"][name]["max_abs"], rel=0.01)
@@ -173,8 +176,8 @@ def test_export_warns_on_stderr_about_fresh_weights(seg_export):
 
 
 def test_export_writes_exactly_the_model_files(seg_export):
-    """The model directory holds the three graphs, the split projector's six and
-    manifest.json, nothing else, and no temporary directory is left beside it."""
+    """The model directory holds the three graphs, the split projector's six, the head's native
+    form and manifest.json, nothing else, and no temporary directory is left beside it."""
     out, rc, _, _ = seg_export
     assert rc == 0
     assert {p.name for p in out.iterdir()} == MODEL_FILES
@@ -255,7 +258,7 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
     argv = ["parity", "--model", seg_dir, "--points", sweep_file, "--json", "--repeats", "2"]
     doc = run_json(capsys, argv)
     assert set(doc) == PARITY_KEYS
-    assert set(doc["graphs"]) == {*CORE_GRAPHS, *SPLIT}
+    assert set(doc["graphs"]) == {*CORE_GRAPHS, *SPLIT, "head.native"}  # and the other form
     assert doc["precision"] == "fp32"
     for name in ("rewrite", "split_projector", "end_to_end"):
         assert doc[name]["max_rel"] <= 1e-4, name
@@ -271,7 +274,7 @@ def test_parity_json_has_the_documented_keys_and_passes(seg_dir, sweep_file, cap
     assert doc["points"] == len(read_nuscenes(sweep_file))
     # where the graphs ran: the CPU provider in fp32 unless asked otherwise
     assert doc["runtime"]["graphs"] == {
-        g: {"provider": "cpu", "precision": "fp32"} for g in CORE_GRAPHS + SPLIT
+        g: {"provider": "cpu", "precision": "fp32", "form": None} for g in CORE_GRAPHS + SPLIT
     }
     assert doc["runtime"]["exact"] is True
 
@@ -439,6 +442,27 @@ def test_tampered_graph_file_is_refused_naming_the_file(
     assert "head.onnx" in line and "sha256" in line
     assert not out.exists()
     assert stdout == ""
+
+
+def test_a_tampered_or_missing_form_file_is_refused_naming_it(seg_dir, tmp_path):
+    """The heads' other forms are checked like every graph file, though the CPU provider runs
+    the default form."""
+    copy = tmp_path / "model"
+    shutil.copytree(seg_dir, copy)
+    native = copy / "head.native.onnx"
+    data = bytearray(native.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    native.write_bytes(bytes(data))
+    with pytest.raises(ModelDirError, match=r"head\.native\.onnx does not match its sha256"):
+        read_model_dir(copy)
+    native.unlink()
+    with pytest.raises(ModelDirError, match=r"head\.native\.onnx is missing"):
+        read_model_dir(copy)
+    # a directory exported before the forms existed holds only the default files
+    manifest = json.loads((copy / "manifest.json").read_text())
+    del manifest["graphs"]["head"]["forms"]
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert read_model_dir(copy).forms == {}
 
 
 @pytest.mark.parametrize("command", ["infer", "parity", "bench"])

@@ -14,13 +14,29 @@ from pointocc_export.parity import MAX_REL, compare
 from pointocc_export.tensorrt import tensorrt_problems
 from pointocc_export.weights import build_model
 from pointocc_runtime.config import PLANES, PointOccConfig, get_config
-from pointocc_runtime.contract import SPLIT_GRAPHS, contracts, graph_names
+from pointocc_runtime.contract import (
+    FORMS,
+    SPLIT_GRAPHS,
+    contracts,
+    form_file,
+    form_key,
+    graph_names,
+)
 from pointocc_runtime.model_dir import read_model_dir, sha256_file
 from pointocc_runtime.pipeline import Pipeline, projector_feed
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import point_tables
 from pointocc_runtime.split import chunk_bounds, pooled_slots, sweep_statistics
 from pointocc_runtime.synthetic import toy_sweep
+
+
+def graph_files(config) -> list[tuple[str, str, str]]:
+    """(key, graph, file) of every graph file an export writes: each graph, then the heads'
+    other forms under the same contract."""
+    files = [(g, g, f"{g}.onnx") for g in graph_names(config) + SPLIT_GRAPHS]
+    forms = [(g, f) for g in graph_names(config) for f in FORMS.get(g, ())]
+    return files + [(form_key(g, f), g, form_file(g, f)) for g, f in forms]
+
 
 #: onnx element types of the contracts' dtypes.
 ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64"}
@@ -86,10 +102,11 @@ def test_contracts_are_the_files_signatures_and_the_hand_worked_shapes(exported,
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name):
     path, model = exported(name)
-    grid = ["grid_head.onnx"] if name == "nano-occ" else []
+    grid = ["grid_head.onnx", "grid_head.native.onnx"] if name == "nano-occ" else []
     split = ["point_features.onnx", "planes.onnx"] + [f"point_stats{i}.onnx" for i in range(4)]
     assert sorted(p.name for p in path.iterdir()) == sorted([
-        "backbone.onnx", "head.onnx", "manifest.json", "projector.onnx", *grid, *split
+        "backbone.onnx", "head.onnx", "head.native.onnx", "manifest.json", "projector.onnx",
+        *grid, *split,
     ])  # fmt: skip
     manifest = json.loads((path / "manifest.json").read_text())
     assert PointOccConfig.from_dict(manifest["config"]) == model.config
@@ -98,22 +115,42 @@ def test_model_directory_holds_its_graphs_and_a_complete_manifest(exported, name
     assert len(manifest["classes"]["colours"]) == 17
     assert manifest["parity"]["rewrite"]["max_rel"] <= MAX_REL
     assert manifest["parity"]["split_projector"]["max_rel"] <= MAX_REL
-    for g in graph_names(model.config) + SPLIT_GRAPHS:
+    for key, g, file in graph_files(model.config):
         entry = manifest["graphs"][g]
-        assert entry["file"] == f"{g}.onnx"
+        if key != g:  # another form: listed under its graph, with its own hash and parity
+            entry = entry["forms"][key.split(".")[1]]
+        assert entry["file"] == file
         assert entry["sha256"] == sha256_file(path / entry["file"])
-        assert manifest["parity"]["graphs"][g]["max_rel"] <= MAX_REL
+        assert manifest["parity"]["graphs"][key]["max_rel"] <= MAX_REL
         onx = onnx.load(str(path / entry["file"]), load_external_data=False)
         meta = {p.key: p.value for p in onx.metadata_props}
         assert PointOccConfig.from_json(meta["pointocc.config"]) == model.config
-        assert meta["pointocc.graph"] == g
+        assert meta["pointocc.graph"] == key
+    heads = [g for g in graph_names(model.config) if g in FORMS]
+    assert set(read_model_dir(path).forms) == set(heads) and heads
+
+
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+def test_the_heads_native_form_is_one_softplus_where_the_default_has_five_operators(exported, name):
+    """The two softplus forms differ in exactly that: the native form's one Softplus (no
+    threshold Where) stands where the default has relu(x) - log(sigmoid(|x|))."""
+    path, model = exported(name)
+    for g in [g for g in graph_names(model.config) if g in FORMS]:
+        default = [n.op_type for n in onnx.load(str(path / f"{g}.onnx")).graph.node]
+        native = [n.op_type for n in onnx.load(str(path / form_file(g, "native"))).graph.node]
+        assert native.count("Softplus") == 1 and "Log" not in native and "Where" not in native
+        assert default.count("Log") == 1 and "Softplus" not in default
+        five = ["Relu", "Abs", "Sigmoid", "Log", "Sub"]
+        assert sorted(native + five) == sorted(default + ["Softplus"]), g
 
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_every_graph_passes_checker_lint_and_contract(exported, name):
     path, model = exported(name)
-    for contract in contracts(model.config).values():
-        onx = onnx.load(str(path / contract.file))
+    cons = contracts(model.config)
+    for _, g, file in graph_files(model.config):
+        contract = cons[g]
+        onx = onnx.load(str(path / file))
         check_graph(onx, contract)  # raises on any problem
         assert {o.domain for o in onx.opset_import} <= {"", "ai.onnx"}
         assert {n.domain for n in onx.graph.node} <= {"", "ai.onnx"}
@@ -135,8 +172,8 @@ def test_deployed_graphs_use_no_reducing_scatter_and_no_grid_sample(exported, na
     ScatterElements(max) is single-threaded, its ScatterND(max) races with duplicate indices);
     the heads read the planes with Gather, not GridSample."""
     path, model = exported(name)
-    for g in graph_names(model.config) + SPLIT_GRAPHS:
-        onx = onnx.load(str(path / f"{g}.onnx"), load_external_data=False)
+    for _, g, file in graph_files(model.config):
+        onx = onnx.load(str(path / file), load_external_data=False)
         ops = {n.op_type for n in onx.graph.node}
         reductions = {
             n.op_type
@@ -339,19 +376,19 @@ def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, na
         }
     feeds["point_features"] = {"features": prepared.features[:700], **stats}
     feeds["planes"] = pooled_slots(pipe.run_graph, prepared, config, bounds, stats)
-    for g in graph_names(config) + SPLIT_GRAPHS:
-        onx = onnx.load(str(path / f"{g}.onnx"))
-        ours = pipe.run_graph(g, feeds[g])
-        for a, b in zip(_reference_outputs(onx, feeds[g]), ours):
+    ours = {g: pipe.run_graph(g, feeds[g]) for g in graph_names(config) + SPLIT_GRAPHS}
+    for key, g, file in graph_files(config):  # the heads' other forms against the same outputs
+        onx = onnx.load(str(path / file))
+        for a, b in zip(_reference_outputs(onx, feeds[g]), ours[g]):
             stats = compare(np.asarray(a), b)
-            assert stats["max_rel"] < 1e-5, (g, stats)
+            assert stats["max_rel"] < 1e-5, (key, stats)
 
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
 def test_every_graph_meets_tensorrt_10s_documented_operator_support(exported, name):
     path, _ = exported(name)
-    for graph in graph_names(get_config(name)) + SPLIT_GRAPHS:
-        assert tensorrt_problems(onnx.load(str(path / f"{graph}.onnx"))) == [], graph
+    for key, _, file in graph_files(get_config(name)):
+        assert tensorrt_problems(onnx.load(str(path / file))) == [], key
 
 
 def test_the_tensorrt_check_reports_what_its_parser_rejects():

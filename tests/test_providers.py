@@ -13,11 +13,13 @@ import pytest
 import pointocc_runtime.providers as providers
 from pointocc.cli import main as cli
 from pointocc_runtime.contract import SPLIT_GRAPHS
+from pointocc_runtime.model_dir import ModelDirError
 from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.providers import (
     Placement,
     ProviderError,
     check_session,
+    graph_forms,
     parse_placement,
     resolve_placement,
 )
@@ -42,9 +44,9 @@ OPENVINO_BF16_MIN_REL = 1e-3
     [
         (None, SEG, dict.fromkeys(SEG, "cpu")),
         ("cpu", OCC, dict.fromkeys(OCC, "cpu")),
-        # a provider alone: the graphs it measured faster on (fp32: the backbone only)
-        ("openvino", OCC, {"projector": "cpu", "backbone": "openvino", "head": "cpu",
-                           "grid_head": "cpu"}),
+        # a provider alone: the graphs it measured faster on (fp32: all but the projector)
+        ("openvino", OCC, {"projector": "cpu", "backbone": "openvino", "head": "openvino",
+                           "grid_head": "openvino"}),
         ("*=openvino", SEG, dict.fromkeys(SEG, "openvino")),
         ("*=openvino,head=cpu", SEG, {"projector": "openvino", "backbone": "openvino",
                                       "head": "cpu"}),
@@ -57,11 +59,17 @@ def test_placement_specs(spec, graphs, expected):
 
 
 def test_a_provider_alone_places_what_it_measured_faster_at_that_precision():
-    """OpenVINO's bf16 projector is 2-3x faster; its fp32 one gains little and costs memory."""
-    assert parse_placement("openvino", SEG, "bf16") == {
-        "projector": "openvino", "backbone": "openvino", "head": "cpu"
-    }  # fmt: skip
+    """OpenVINO's bf16 projector is 2-4x faster; its fp32 one gains less and costs memory; its
+    bf16 grid head is slower than its fp32 one, which the provider alone therefore keeps."""
+    assert parse_placement("openvino", SEG, "bf16") == dict.fromkeys(SEG, "openvino")
     assert parse_placement("openvino", SEG, "fp32")["projector"] == "cpu"
+    placed = resolve_placement("openvino", "bf16", OCC)
+    assert placed["grid_head"] == Placement("openvino", "fp32")
+    assert placed["backbone"] == placed["head"] == Placement("openvino", "bf16")
+    # an explicit spec applies the asked precision to every graph it places
+    assert resolve_placement("*=openvino", "bf16", OCC)["grid_head"] == Placement(
+        "openvino", "bf16"
+    )
 
 
 @pytest.mark.parametrize(
@@ -79,7 +87,7 @@ def test_bad_placement_specs_say_what_is_allowed(spec, match):
 
 
 def test_precision_applies_where_the_provider_runs_it_and_is_never_ignored():
-    placed = resolve_placement("openvino", "bf16", OCC)
+    placed = resolve_placement("backbone=openvino,projector=openvino", "bf16", OCC)
     assert placed["backbone"] == placed["projector"] == Placement("openvino", "bf16")
     assert all(placed[g] == Placement("cpu", "fp32") for g in ("head", "grid_head"))
     assert not placed["backbone"].exact and placed["head"].exact
@@ -139,10 +147,43 @@ def test_cli_errors_are_one_line_and_reports_say_where_graphs_ran(exported, tmp_
     doc = json.loads(capsys.readouterr().out)
     # every graph of the directory, the split projector's too
     assert doc["runtime"]["graphs"] == {
-        g: {"provider": "cpu", "precision": "fp32"} for g in SEG + SPLIT_GRAPHS
+        g: {"provider": "cpu", "precision": "fp32", "form": None} for g in SEG + SPLIT_GRAPHS
     }
     assert doc["runtime"]["exact"] is True
     assert doc["runtime"]["versions"]["onnxruntime"] == ort.__version__
+
+
+def test_each_provider_runs_the_form_it_measured_faster_where_the_directory_holds_it():
+    held = {"head": ("native",), "grid_head": ("native",)}
+    placement = {
+        "projector": Placement("openvino"),
+        "backbone": Placement("openvino", "bf16"),
+        "head": Placement("openvino"),
+        "grid_head": Placement("cpu"),
+    }
+    assert providers.FORM == {"openvino": "native"}
+    assert graph_forms(placement, held) == {"head": "native"}
+    # a directory exported before the forms: every graph in its default form
+    assert graph_forms(placement, {}) == {}
+    assert graph_forms({g: Placement("cuda") for g in OCC}, held) == {}
+
+
+def test_a_pipeline_switches_a_head_to_another_form_and_back(exported):
+    """`use_form` reopens the graph from its other file; the native form's grid logits equal
+    the default's to float32 rounding, and a form the directory lacks is refused."""
+    path, _ = exported("nano-occ")
+    pipe = Pipeline.from_dir(path, threads=2)
+    assert pipe.forms == {}
+    tpv = pipe.tpv(pipe.prepare(toy_sweep(3000, seed=5)))
+    default = pipe.grid_logits(tpv).copy()
+    pipe.use_form("grid_head", "native")
+    assert pipe.describe()["graphs"]["grid_head"]["form"] == "native"
+    native = pipe.grid_logits(tpv)
+    assert 0 < np.abs(native - default).max() <= 1e-5 * np.abs(default).max()
+    pipe.use_form("grid_head", None)
+    assert np.array_equal(pipe.grid_logits(tpv), default)
+    with pytest.raises(ModelDirError, match="holds no 'fast' form of grid_head"):
+        pipe.use_form("grid_head", "fast")
 
 
 # -- the OpenVINO provider, for real -----------------------------------------------------------
@@ -165,7 +206,8 @@ def test_openvino_runs_every_graph_and_fp32_matches_the_cpu_provider(exported):
     assert rel <= OPENVINO_FP32_MAX_REL
     assert (labels == ref_labels).mean() > 0.999
     doc = fp32.describe()
-    assert doc["exact"] and doc["graphs"]["head"] == {"provider": "openvino", "precision": "fp32"}
+    assert doc["exact"]
+    assert doc["graphs"]["head"] == {"provider": "openvino", "precision": "fp32", "form": "native"}
     assert doc["versions"]["onnxruntime-ep-openvino"]
 
     bf16 = Pipeline.from_dir(path, threads=2, provider="*=openvino", precision="bf16")
@@ -182,5 +224,23 @@ def test_parity_on_openvino_holds_the_exact_thresholds(exported, capsys):
                 "--json"])  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
     assert code == 0 and doc["passed"] and doc["precision"] == "fp32"
-    assert doc["runtime"]["graphs"]["backbone"] == {"provider": "openvino", "precision": "fp32"}
+    assert doc["runtime"]["graphs"]["backbone"] == {
+        "provider": "openvino", "precision": "fp32", "form": None,
+    }  # fmt: skip
     assert doc["graphs"]["backbone"]["max_rel"] <= 1e-4
+
+
+@needs_openvino
+def test_openvino_runs_the_heads_native_softplus_and_both_forms_hold_parity(exported, capsys):
+    """On OpenVINO the heads run their one-Softplus form (`FORM`); parity proves both forms
+    there, each within the exact thresholds."""
+    path, _ = exported("nano-occ")
+    pipe = Pipeline.from_dir(path, threads=2, provider="head=openvino,grid_head=openvino")
+    assert pipe.forms == {"head": "native", "grid_head": "native"}
+    code = cli(["parity", "--model", str(path), "--provider", "head=openvino,grid_head=openvino",
+                "--repeats", "2", "--json"])  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    assert code == 0 and doc["passed"]
+    for g in ("head", "head.native", "grid_head", "grid_head.native"):
+        assert doc["graphs"][g]["max_rel"] <= 1e-4, g
+    assert doc["runtime"]["graphs"]["grid_head"]["form"] == "native"

@@ -61,7 +61,7 @@ def test_numpy_streamed_upsampling_matches_torch_trilinear(slab):
 def test_parity_on_a_generated_sweep(exported, name):
     path, model = exported(name)
     doc = parity(model, path, toy_sweep(6000, seed=7), repeats=3)
-    for g in ("projector", "backbone", "head"):
+    for g in ("projector", "backbone", "head", "head.native"):  # and the head's other form
         assert doc["graphs"][g]["max_rel"] <= MAX_REL, (g, doc["graphs"][g])
         assert doc["graphs"][g]["cosine"] > 0.999999
     assert doc["label_agreement"] >= MIN_LABEL_AGREEMENT

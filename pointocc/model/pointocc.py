@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANES, PointOccConfig
-from pointocc_runtime.contract import DEFAULT_CHUNK
+from pointocc_runtime.contract import DEFAULT_CHUNK, FORMS, form_key
 from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
 
 from .deploy import DeployEncoder, DeployProjector, GridHead, PointHead, split_graphs
@@ -74,7 +74,8 @@ class PointOcc(nn.Module):
         self.tpv_aggregator = TPVHead(config)
 
     def graphs(self, pointwise: str = "conv") -> dict[str, nn.Module]:
-        """The deployment graphs' modules (`deploy`), all built from one copy of this model's
+        """The deployment graphs' modules (`deploy`; the heads' other forms keyed
+        `contract.form_key`), all built from one copy of this model's
         current weights, so training the model afterwards changes none of them; `pointwise` is
         how the backbone runs its Swin FFNs (`deploy.POINTWISE`)."""
         snapshot = copy.deepcopy(self).eval()
@@ -89,6 +90,12 @@ class PointOcc(nn.Module):
         }
         if self.config.task == "occ":
             out["grid_head"] = GridHead(self.config, head)
+        # each head's other forms (`pointocc_runtime.contract.FORMS`), keyed "graph.form"
+        for form in FORMS["head"]:
+            out[form_key("head", form)] = PointHead(head, form)
+        if self.config.task == "occ":
+            for form in FORMS["grid_head"]:
+                out[form_key("grid_head", form)] = GridHead(self.config, head, form)
         return {**out, **split_graphs(snapshot.lidar_tokenizer)}
 
     # -- the three stages ----------------------------------------------------------------------

@@ -7,8 +7,11 @@ What changes against the faithful head (docs/graphs.md, "Heads"):
   (`deploy.encoder.DeployEncoder`).
 - No activation separates the decoder's second Linear from the classifier: they fold into one
   hidden -> classes Linear (`FoldedDecoder`, folded in float64).
-- Softplus is written relu(x) - log(sigmoid(|x|)), which lowers to vectorised onnxruntime
-  kernels; beyond torch's threshold 20 the two differ by under 2e-9.
+- Softplus has two forms (`SOFTPLUS_FORMS`), each the faster on some provider: "split",
+  relu(x) - log(sigmoid(|x|)), lowers to five vectorised onnxruntime CPU kernels (the default
+  graph); "native" is one ONNX Softplus, which OpenVINO runs as one fused vectorised kernel and
+  onnxruntime's CPU provider 2x slower than "split" (docs/performance.md). Beyond torch's
+  threshold 20 either differs from torch's softplus by under 2e-9.
 - For the fixed occupancy grid (`GridHead`) the queries are separable: a column reads HW once
   (9 taps) for all its heights and the per-frame grid table with 2 + 2 taps.
 
@@ -37,15 +40,29 @@ def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
 
 
 def softplus(x: Tensor) -> Tensor:
-    """log(1 + exp(x)), stable for all x."""
+    """log(1 + exp(x)), stable for all x, as relu(x) - log(sigmoid(|x|)) (the "split" form)."""
     return torch.relu(x) - torch.log(torch.sigmoid(x.abs()))
+
+
+def native_softplus(x: Tensor) -> Tensor:
+    """log(1 + exp(x)) as torch's softplus, exported as one ONNX Softplus (the "native" form;
+    `pointocc_export.graphs` drops torch's threshold, above which the two differ by < 2e-9)."""
+    return F.softplus(x)
+
+
+#: The head graphs' softplus forms: the default graph's first, then the others a model directory
+#: also holds (`pointocc_runtime.contract.FORMS`).
+SOFTPLUS_FORMS = {"split": softplus, "native": native_softplus}
 
 
 class FoldedDecoder(nn.Module):
     """softplus(h) -> logits, the decoder's second Linear and the classifier folded into one."""
 
-    def __init__(self, head: TPVHead):
+    def __init__(self, head: TPVHead, form: str = "split"):
         super().__init__()
+        if form not in SOFTPLUS_FORMS:
+            raise ValueError(f"softplus form must be one of {tuple(SOFTPLUS_FORMS)}, got {form!r}")
+        self.activation = SOFTPLUS_FORMS[form]
         lin2, cls = head.decoder[2], head.classifier
         w2, b2 = lin2.weight.detach().double(), lin2.bias.detach().double()
         wc, bc = cls.weight.detach().double(), cls.bias.detach().double()
@@ -54,15 +71,15 @@ class FoldedDecoder(nn.Module):
 
     def forward(self, h: Tensor) -> Tensor:
         """(..., hidden) pre-activations -> (..., classes) logits."""
-        return F.linear(softplus(h), self.weight, self.bias)
+        return F.linear(self.activation(h), self.weight, self.bias)
 
 
 class PointHead(nn.Module):
     """The head graph: logits at arbitrary queries from their sampling tables."""
 
-    def __init__(self, head: TPVHead):
+    def __init__(self, head: TPVHead, form: str = "split"):
         super().__init__()
-        self.decode = FoldedDecoder(head)
+        self.decode = FoldedDecoder(head, form)
 
     def forward(
         self,
@@ -91,10 +108,10 @@ class GridHead(nn.Module):
     column reads 2 + 2 rows of (Z * hidden) from the grid table, and HW once (9 taps).
     """
 
-    def __init__(self, config: PointOccConfig, head: TPVHead):
+    def __init__(self, config: PointOccConfig, head: TPVHead, form: str = "split"):
         super().__init__()
         self.config = config
-        self.decode = FoldedDecoder(head)
+        self.decode = FoldedDecoder(head, form)
 
     def forward(
         self,
@@ -112,4 +129,12 @@ class GridHead(nn.Module):
         return self.decode(h)  # (G, Z, classes)
 
 
-__all__ = ["FoldedDecoder", "GridHead", "PointHead", "softplus", "tap_sum"]
+__all__ = [
+    "SOFTPLUS_FORMS",
+    "FoldedDecoder",
+    "GridHead",
+    "PointHead",
+    "native_softplus",
+    "softplus",
+    "tap_sum",
+]
