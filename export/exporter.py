@@ -29,12 +29,12 @@ from pointocc_runtime.config import PLANES, PointOccConfig
 from pointocc_runtime.contract import (
     DEFAULT_CHUNK,
     DEFAULT_GRID_CHUNK,
-    FORMS,
     NORM_WIDTHS,
     SPLIT_GRAPHS,
     contracts,
     form_file,
     form_key,
+    form_pairs,
     graph_names,
 )
 from pointocc_runtime.model_dir import (
@@ -192,7 +192,7 @@ def _export_into(
     }
     report: dict[str, dict[str, Any]] = {}
     # every graph, then the heads' other forms (the same contract and example, another file)
-    forms = [(g, f) for g in graph_names(config) for f in FORMS.get(g, ())]
+    forms = form_pairs(config)
     files = [(name, name, cons[name].file) for name in names]
     files += [(form_key(g, f), g, form_file(g, f)) for g, f in forms]
     for key, name, file in files:
@@ -237,8 +237,11 @@ def _export_into(
         },
     }
     for g, f in forms:
-        entry = {"file": form_file(g, f), "sha256": sha256_file(tmp / form_file(g, f))}
-        manifest["graphs"][g].setdefault("forms", {})[f] = entry
+        file = form_file(g, f)
+        manifest["graphs"][g].setdefault("forms", {})[f] = {
+            "file": file,
+            "sha256": sha256_file(tmp / file),
+        }
     _write_json(tmp / MANIFEST, manifest)
 
     log(f"parity against PyTorch on a {len(points):,}-point sweep ...")

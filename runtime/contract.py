@@ -54,6 +54,11 @@ FILES = {g: f"{g}.onnx" for g in GRAPHS + SPLIT_GRAPHS}
 FORMS: dict[str, tuple[str, ...]] = {"head": ("native",), "grid_head": ("native",)}
 
 
+def form_pairs(config: PointOccConfig) -> list[tuple[str, str]]:
+    """(graph, form) of every other form a model of this config exports, in export order."""
+    return [(g, f) for g in graph_names(config) for f in FORMS.get(g, ())]
+
+
 def form_key(graph: str, form: str | None) -> str:
     """The name of a graph's form ("grid_head.native"; the graph's own name for its default)."""
     return f"{graph}.{form}" if form else graph

@@ -193,7 +193,7 @@ class Pipeline:
         else:
             self.forms[graph] = form
         if graph in self.sessions:
-            del self.sessions[graph]
+            del self.sessions[graph]  # the old session goes before the new one loads
             self.sessions[graph] = self._open(graph)
 
     def run_graph(self, name: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:

@@ -20,6 +20,7 @@ from pointocc_runtime.contract import (
     contracts,
     form_file,
     form_key,
+    form_pairs,
     graph_names,
 )
 from pointocc_runtime.model_dir import read_model_dir, sha256_file
@@ -34,8 +35,7 @@ def graph_files(config) -> list[tuple[str, str, str]]:
     """(key, graph, file) of every graph file an export writes: each graph, then the heads'
     other forms under the same contract."""
     files = [(g, g, f"{g}.onnx") for g in graph_names(config) + SPLIT_GRAPHS]
-    forms = [(g, f) for g in graph_names(config) for f in FORMS.get(g, ())]
-    return files + [(form_key(g, f), g, form_file(g, f)) for g, f in forms]
+    return files + [(form_key(g, f), g, form_file(g, f)) for g, f in form_pairs(config)]
 
 
 #: onnx element types of the contracts' dtypes.

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANES, PointOccConfig
-from pointocc_runtime.contract import DEFAULT_CHUNK, FORMS, form_key
+from pointocc_runtime.contract import DEFAULT_CHUNK, form_key, form_pairs
 from pointocc_runtime.preprocess import PreparedPoints, occupancy_queries, prepare_points
 
 from .deploy import DeployEncoder, DeployProjector, GridHead, PointHead, split_graphs
@@ -90,12 +90,13 @@ class PointOcc(nn.Module):
         }
         if self.config.task == "occ":
             out["grid_head"] = GridHead(self.config, head)
-        # each head's other forms (`pointocc_runtime.contract.FORMS`), keyed "graph.form"
-        for form in FORMS["head"]:
-            out[form_key("head", form)] = PointHead(head, form)
-        if self.config.task == "occ":
-            for form in FORMS["grid_head"]:
-                out[form_key("grid_head", form)] = GridHead(self.config, head, form)
+        # the heads' other forms (`pointocc_runtime.contract.FORMS`), keyed "graph.form"
+        build = {
+            "head": lambda f: PointHead(head, f),
+            "grid_head": lambda f: GridHead(self.config, head, f),
+        }
+        for g, form in form_pairs(self.config):
+            out[form_key(g, form)] = build[g](form)
         return {**out, **split_graphs(snapshot.lidar_tokenizer)}
 
     # -- the three stages ----------------------------------------------------------------------
