@@ -39,10 +39,9 @@ def frame_feeds(pipeline: Pipeline, points: np.ndarray) -> dict[str, tuple[dict,
     backbone = pipeline.sessions["backbone"]
     tpv = dict(zip(backbone.contract.output_names, backbone.run(feeds["backbone"][0])))
     if pipeline.config.task == "occ":  # occupancy frames use the grid head only
-        grid = pipeline.model.grid_chunk
-        columns = {k: v[:grid] for k, v in pipeline.grid.columns.items()}
-        calls = -(-pipeline.grid.num_columns // grid)
-        feeds["grid_head"] = ({**pipeline._feed("grid_head", tpv), **columns}, calls)
+        chunks = pipeline.grid_chunks()
+        first = {**pipeline._feed("grid_head", tpv), **chunks[0].feed}  # a full call
+        feeds["grid_head"] = (first, len(chunks))
         return feeds
     chunk = pipeline.model.query_chunk
     tables = point_tables(prepared.queries[:chunk], pipeline.config)

@@ -21,11 +21,12 @@ import numpy as np
 import torch
 
 from pointocc.model import PointOcc, occupancy_labels, projector_inputs
+from pointocc.model.deploy import run_grid_head
 from pointocc_runtime.config import PLANES
 from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, NORM_WIDTHS, contracts, form_key
 from pointocc_runtime.pipeline import Pipeline, labels_from_logits, projector_feed
 from pointocc_runtime.preprocess import prepare_points
-from pointocc_runtime.sampling import grid_tables, point_tables
+from pointocc_runtime.sampling import grid_chunks, grid_tables, point_tables
 from pointocc_runtime.split import chunk_bounds, pooled_slots, split_planes, sweep_statistics
 
 from .quantize import QUANTISED_GRAPHS
@@ -111,13 +112,8 @@ def torch_reference(model: PointOcc, points: np.ndarray, chunk: int) -> dict[str
         tpv = model.encode(*model.project(*projector_inputs(prepared)))
         ref["point_logits"] = model.query_logits(tpv, torch.from_numpy(queries), chunk).numpy()
         if occ:
-            columns = grid_tables(config).columns
-            step = DEFAULT_GRID_CHUNK
-            grid_head, grid_in = graphs["grid_head"], [rows[0], *rows[3:]]
-            grid = torch.cat([
-                grid_head(*grid_in, *[torch.from_numpy(v[a : a + step]) for v in columns.values()])
-                for a in range(0, len(columns["hw_index"]), step)
-            ])  # (X*Y, Z, classes)  # fmt: skip
+            chunks = grid_chunks(grid_tables(config), DEFAULT_GRID_CHUNK)
+            grid = run_grid_head(graphs["grid_head"], rows[0], rows[3], chunks)  # (X*Y, Z, K)
             k = config.num_classes
             ref["grid_deployed"] = grid.permute(2, 0, 1).reshape(k, *config.occ_coarse_size).numpy()
             coarse = model.occupancy_logits(tpv, chunk)

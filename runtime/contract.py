@@ -12,9 +12,10 @@ Graphs (R_p = rows of plane p after the neck, U/2 * V/2; H = the head's hidden w
                occupancy models grid_table [phi + rho, Z * H]                     (static)
     head       tpv_*, {p}_index [Q, T_p] i64, {p}_weight [Q, T_p] f32 -> logits [Q, classes]
                (Q dynamic, or fixed to the query chunk in the static variant)
-    grid_head  occupancy models only: tpv_hw, grid_table, hw_index / hw_weight [G, 9],
-               side_index / side_weight [G, 4] (G columns of the coarse grid)
-               -> logits [G, Z, classes]     (G dynamic, or fixed in the static variant)
+    grid_head  occupancy models only: tpv_hw, grid_table, hw_index / hw_weight [G, 9] (G columns
+               of the coarse grid), side_rows [R] i64 (the grid table rows they read),
+               side_matrix [G, R] f32 (their side taps over those rows)
+               -> logits [G, Z, classes]     (G, R dynamic, or fixed in the static variant)
     head.native, grid_head.native: the same contracts, softplus as one ONNX operator (`FORMS`)
 
 The split projector (`SPLIT_GRAPHS`: the projector's function over chunks of n points, for sweeps
@@ -31,7 +32,7 @@ from dataclasses import dataclass
 
 from .config import PLANE_AXES, PLANES, PointOccConfig
 from .pooling import ARITY, POOL_DEPTH
-from .sampling import tap_count
+from .sampling import side_rows_bound, tap_count
 
 #: The graphs a model directory must hold; occupancy models have all four, segmentation models
 #: no grid_head (`graph_names`).
@@ -195,12 +196,14 @@ def contracts(
     }
     if occ:
         g: int | str = static_grid_chunk if static_grid_chunk else "G"
-        columns = []
-        for name, t in (("hw", tap_count(n_rho) * tap_count(n_phi)), ("side", 4)):
-            columns += [
-                TensorSpec(f"{name}_index", "int64", (g, t)),
-                TensorSpec(f"{name}_weight", "float32", (g, t)),
-            ]
+        r: int | str = side_rows_bound(config, g) if isinstance(g, int) else "R"
+        t = tap_count(n_rho) * tap_count(n_phi)
+        columns = [
+            TensorSpec("hw_index", "int64", (g, t)),
+            TensorSpec("hw_weight", "float32", (g, t)),
+            TensorSpec("side_rows", "int64", (r,)),
+            TensorSpec("side_matrix", "float32", (g, r)),
+        ]
         out["grid_head"] = GraphContract(
             "grid_head",
             (tpv[0], *grid, *columns),

@@ -33,13 +33,18 @@ MANIFEST = "manifest.json"
 FORMAT = "pointocc-model"
 #: Bumped whenever a graph's contract, the manifest layout or the function the graphs compute
 #: changes incompatibly. 3: every plane's pooling floored at 0, as the original's spconv pool.
-FORMAT_VERSION = 3
+#: 4: the grid head takes each call's side rows and a dense side matrix (`sampling.grid_chunks`).
+FORMAT_VERSION = 4
 #: Why each older version is refused, beyond its number.
 OLDER = {
     2: "its projector pools the HW plane (and, for segmentation, every plane) without the "
     "original's floor at 0, so it computes another function than the original and than this "
     "version",
+    3: "its grid head takes per-column side taps (side_index / side_weight), this version's the "
+    "side rows of each call and a dense side matrix (side_rows / side_matrix)",
 }
+#: Older versions whose graphs are this version's for some tasks: {version: those tasks}.
+SAME_FOR = {3: ("seg",)}
 
 
 class ModelDirError(ValueError):
@@ -205,6 +210,9 @@ def read_model_dir(path: str | Path, verify: bool = True, unfinished: bool = Fal
     if manifest.get("format") != FORMAT:
         raise ModelDirError(f"{manifest_path} is not a {FORMAT} manifest")
     version = manifest.get("format_version")
+    config = manifest.get("config")
+    if isinstance(config, dict) and config.get("task") in SAME_FOR.get(version, ()):
+        version = FORMAT_VERSION  # e.g. segmentation models of version 3: no grid head
     if version in OLDER:
         raise ModelDirError(
             f"{path} has model format version {version}: {OLDER[version]}. Re-export it with "

@@ -20,7 +20,7 @@ from .model_dir import ModelDir, ModelDirError, read_model_dir
 from .pooling import FIXED_TREE_POINTS
 from .preprocess import DEFAULT_BOUNDS, PointBounds, PreparedPoints, drop_invalid, prepare_points
 from .providers import graph_forms, resolve_placement, versions
-from .sampling import GridTables, grid_tables, point_tables
+from .sampling import GridChunk, GridTables, grid_chunks, grid_tables, point_tables
 from .session import GraphSession
 from .split import POINT_CHUNK, SPLIT_ABOVE, split_planes
 from .upsample import occupancy_argmax
@@ -178,6 +178,7 @@ class Pipeline:
         #: Called with each stage's name as it starts (a progress display), or None.
         self.on_stage: Callable[[str], None] | None = None
         self._grid: GridTables | None = None
+        self._grid_chunks: dict[int, list[GridChunk]] = {}
 
     def _open(self, name: str) -> GraphSession:
         contract = self.model.contracts[name]
@@ -329,19 +330,32 @@ class Pipeline:
             self._grid = grid_tables(self.config)
         return self._grid
 
+    def grid_chunks(self, chunk: int | None = None) -> list[GridChunk]:
+        """The grid head's calls of `chunk` columns (default: the model's grid chunk; a static
+        grid head's fixed count), computed on first use per size."""
+        spec = {s.name: s for s in self.model.contracts["grid_head"].inputs}["side_rows"]
+        rows = spec.shape[0] if isinstance(spec.shape[0], int) else None
+        step = self._fixed("grid_head") or chunk or self.model.grid_chunk
+        if step not in self._grid_chunks:
+            self._grid_chunks[step] = grid_chunks(self.grid, step, rows)
+        return self._grid_chunks[step]
+
     def grid_logits(self, tpv: dict[str, np.ndarray], chunk: int | None = None) -> np.ndarray:
-        """Coarse occupancy logits (classes, X, Y, Z) from the grid head, column chunk by chunk."""
+        """Coarse occupancy logits (classes, X, Y, Z) from the grid head, chunk by chunk."""
         if "grid_head" not in self.sessions:
             raise ValueError(f"{self.model.path} has no grid_head graph (a segmentation model)")
-        columns = self.grid.columns
-        total = self.grid.num_columns
         nz, k = self.config.occ_coarse_size[2], self.config.num_classes
-        out = np.empty((total, nz, k), np.float32)
+        out = np.empty((self.grid.num_columns, nz, k), np.float32)
+        session, feed = self.sessions["grid_head"], self._feed("grid_head", tpv)
+        chunks = self.grid_chunks(chunk)
 
-        def tables(a: int, b: int) -> dict[str, np.ndarray]:
-            return {name: v[a:b] for name, v in columns.items()}
+        def run_all():
+            for c in chunks:
+                feed.update(c.feed)
+                out[c.columns] = session.run(feed)[0][: len(c.columns)]
+            return out
 
-        self._chunked("grid_head", tpv, tables, total, out, chunk or self.model.grid_chunk)
+        self._timed("head", run_all)
         # (classes, X, Y, Z) as a view: the memory stays channel-last, as the upsampling wants it
         return out.reshape(*self.config.occ_coarse_size, k).transpose(3, 0, 1, 2)
 
@@ -371,7 +385,7 @@ class Pipeline:
             raise ValueError("the streamed upsampling supports occ_coarse_ratio = 2 only")
         coarse = self.occupancy_logits(points)
         check_finite(coarse, "coarse voxels", axis=0)
-        labels = self._timed("upsample", lambda: occupancy_argmax(coarse, threads=self.threads))
+        labels = self._timed("upsample", lambda: occupancy_argmax(coarse))
         return (labels, coarse) if return_coarse else labels
 
     # -- streams -------------------------------------------------------------------------------

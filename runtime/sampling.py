@@ -17,6 +17,7 @@ segmentation, once per model for the fixed occupancy grid, where the query grid 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from .preprocess import occupancy_queries
 
 #: Taps per axis of the composed upsample + sample.
 AXIS_TAPS = 3
+#: A grid_head call's local side rows are padded to a multiple of this many (`grid_chunks`), so
+#: providers that prepare a kernel per input shape see a few shapes, not one per call.
+SIDE_ROW_ALIGN = 16
 
 
 def tap_count(n: int) -> int:
@@ -145,6 +149,95 @@ class GridTables:
         return len(self.columns["hw_index"])
 
 
+@dataclass(frozen=True)
+class GridChunk:
+    """One grid_head call: the columns it answers and its inputs.
+
+    Attributes:
+        columns: (G',) int64 flat column ids (C order of (x, y)); the call's first G' outputs.
+        feed: hw_index / hw_weight [G, 9] (as `GridTables.columns`), side_rows [R] (the grid
+            table rows that the chunk's columns read, ascending, padded with repeats of the
+            first) and side_matrix [G, R] (each column's 4 side taps as a dense row over them:
+            side = side_matrix @ grid_table[side_rows]). G = G' except for a static head's
+            last chunk, padded with copies of its first column.
+    """
+
+    columns: np.ndarray
+    feed: dict[str, np.ndarray]
+
+
+def compact_groups(position: np.ndarray, size: int) -> list[np.ndarray]:
+    """Split the points position (P, 2) into groups of `size` (one group may be smaller), each
+    compact: recursive splits at a multiple of `size` along the wider coordinate range.
+
+    The grid head's columns grouped this way by their (phi, rho) tap coordinates read few grid
+    table rows per call (48 on average for 256 columns of OpenOccupancy, against 282 for
+    consecutive columns in C order)."""
+    groups, todo = [], [np.arange(len(position))]
+    while todo:
+        idx = todo.pop()
+        if len(idx) <= size:
+            groups.append(idx)
+            continue
+        p = position[idx]
+        axis = int(np.ptp(p[:, 1]) > np.ptp(p[:, 0]))
+        idx = idx[np.argsort(p[:, axis], kind="stable")]
+        half = (len(idx) // size + 1) // 2 * size
+        todo += [idx[half:], idx[:half]]  # the first half is split first
+    return groups
+
+
+def side_groups(tables: GridTables, chunk: int) -> list[np.ndarray]:
+    """The grid's columns in compact groups of `chunk` by their phi and rho tap coordinates
+    (first tap + second weight: continuous, in grid table rows)."""
+    index, weight = tables.columns["side_index"], tables.columns["side_weight"]
+    position = np.stack([index[:, 0] + weight[:, 1], index[:, 2] + weight[:, 3]], 1)
+    return compact_groups(position, chunk)
+
+
+def grid_chunks(tables: GridTables, chunk: int, rows: int | None = None) -> list[GridChunk]:
+    """The grid head's calls: columns in compact groups of `chunk` (`compact_groups`), each with
+    its local side rows and dense side matrix.
+
+    Args:
+        tables: the grid's tables.
+        chunk: columns per call.
+        rows: a static head's fixed R (`side_rows_bound`); its last chunk is also padded to
+            `chunk` columns. None: R per call, rounded up to SIDE_ROW_ALIGN.
+    """
+    index, weight = tables.columns["side_index"], tables.columns["side_weight"]
+    out = []
+    for cols in side_groups(tables, chunk):
+        if rows is not None and len(cols) < chunk:
+            cols_fed = np.concatenate([cols, np.repeat(cols[:1], chunk - len(cols))])
+        else:
+            cols_fed = cols
+        local = np.unique(index[cols_fed])
+        width = rows if rows is not None else -(-len(local) // SIDE_ROW_ALIGN) * SIDE_ROW_ALIGN
+        if len(local) > width:
+            raise ValueError(f"a grid_head call needs {len(local)} side rows, more than {width}")
+        side_rows = np.concatenate([local, np.repeat(local[:1], width - len(local))])
+        slot = np.searchsorted(local, index[cols_fed])  # (G, 4) positions in side_rows
+        feed = {
+            "hw_index": tables.columns["hw_index"][cols_fed],
+            "hw_weight": tables.columns["hw_weight"][cols_fed],
+            "side_rows": side_rows.astype(np.int64),
+            "side_matrix": dense(slot, weight[cols_fed], width),
+        }
+        out.append(GridChunk(cols.astype(np.int64), feed))
+    return out
+
+
+@lru_cache(maxsize=8)
+def side_rows_bound(config: PointOccConfig, chunk: int) -> int:
+    """The most side rows any call of `chunk` columns reads, rounded up to SIDE_ROW_ALIGN: a
+    static grid head's fixed R."""
+    tables = grid_tables(config)
+    index = tables.columns["side_index"]
+    most = max(len(np.unique(index[c])) for c in side_groups(tables, chunk))
+    return -(-most // SIDE_ROW_ALIGN) * SIDE_ROW_ALIGN
+
+
 def grid_tables(config: PointOccConfig) -> GridTables:
     """The occupancy grid's tables; checks that the grid is separable as assumed."""
     nx, ny, nz = config.occ_coarse_size
@@ -168,13 +261,19 @@ def grid_tables(config: PointOccConfig) -> GridTables:
 
 
 __all__ = [
+    "SIDE_ROW_ALIGN",
+    "GridChunk",
     "GridTables",
     "axis_taps",
+    "compact_groups",
     "dense",
+    "grid_chunks",
     "grid_tables",
     "plane_taps",
     "point_tables",
     "sample_taps",
+    "side_groups",
+    "side_rows_bound",
     "tap_count",
     "upsample_matrix",
 ]

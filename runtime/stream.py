@@ -396,7 +396,7 @@ class _Stages:
             coarse = pipeline.grid_logits(tpv)
             check_finite(coarse, "coarse voxels", axis=0)
             t2 = time.perf_counter()
-            labels = occupancy_argmax(coarse, threads=pipeline.threads)
+            labels = occupancy_argmax(coarse)
             t3 = time.perf_counter()
             times["upsample"] = (t3 - t2) * 1e3
         times["backbone"], times["head"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3

@@ -10,18 +10,17 @@ slabs along x with one coarse plane of halo on each side, so at most
 (713 MB for OpenOccupancy).
 
 Labels need only the argmax, and a fine voxel's logits are a convex combination of its 8 coarse
-neighbours (the 2x2x2 block {i - 1, i} or {i, i + 1} per axis, clamped). Where one class is the
-argmax of all 8, it is the argmax of every convex combination of them (and the first of any
-tie, like argmax), so `occupancy_argmax` interpolates only the fine voxels whose block is mixed
-and copies the block's class elsewhere: exact, and most blocks of a real scene are uniform.
+neighbours: the fine voxels 2s - 1 and 2s of an axis both read the coarse s - 1 and s (clamped),
+so the fine grid falls into blocks of 2 x 2 x 2 voxels that share their 8 coarse corners. Where
+one class is the argmax of all 8, it is the argmax of every convex combination of them (and the
+first of any tie, like argmax), so `occupancy_argmax` copies that class to the block; only a
+mixed block is interpolated, its 8 fine voxels at once from one gather of its 8 corners. That
+is exact, and most blocks of a real scene are uniform.
 """
 
 from __future__ import annotations
 
-import itertools
-import os
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -52,60 +51,60 @@ def upsample_slabs(coarse: np.ndarray, slab: int = 8) -> Iterator[tuple[int, np.
         yield 2 * a, fine
 
 
-def _axis_taps(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per fine index f in [0, 2n): its block s = (f + 1) // 2 in [0, n], the block's coarse
-    taps s - 1 and s clamped to [0, n - 1], and the first tap's weight (0.25 for even f = 2i,
-    whose taps are i - 1 and i; 0.75 for odd f = 2i + 1, whose taps are i and i + 1)."""
-    f = np.arange(2 * n)
-    block = (f + 1) // 2
-    first = np.where(f % 2 == 0, 0.25, 0.75).astype(np.float32)
-    return block, np.clip(block - 1, 0, n - 1), np.minimum(block, n - 1), first
+#: Per axis, the weights of a block's two fine voxels (rows t: fine 2s - 1, fine 2s) on its two
+#: coarse taps (columns c: s - 1, s): fine 2s - 1 = 2(s - 1) + 1 is 0.75 / 0.25, fine 2s is
+#: 0.25 / 0.75. A block's 8 fine voxels are `BLOCK_WEIGHTS` (8 x 8, (tx, ty, tz) x (cx, cy, cz))
+#: times its 8 corners' logits.
+AXIS_WEIGHTS = np.array([[0.75, 0.25], [0.25, 0.75]], np.float32)
+BLOCK_WEIGHTS = np.kron(AXIS_WEIGHTS, np.kron(AXIS_WEIGHTS, AXIS_WEIGHTS))
 
 
-def occupancy_argmax(
-    coarse: np.ndarray, chunk: int = 1 << 16, threads: int | None = None
-) -> np.ndarray:
+def _corner_offsets(n: int, stride: int) -> np.ndarray:
+    """(2, n + 1): flat offsets of block s's two coarse taps s - 1 and s along one axis, clamped
+    to [0, n - 1] (the blocks s = 0 and s = n lie half outside the grid)."""
+    s = np.arange(n + 1)
+    return np.stack([np.clip(s - 1, 0, n - 1), np.minimum(s, n - 1)]) * stride
+
+
+def occupancy_argmax(coarse: np.ndarray, chunk: int = 8192) -> np.ndarray:
     """Coarse logits (K, X, Y, Z) -> uint8 labels (2X, 2Y, 2Z) of the x2 trilinear upsampling.
 
+    Works block by block: block s = (sx, sy, sz) in [0, X] x [0, Y] x [0, Z] holds the fine
+    voxels 2s - 1 and 2s of each axis (those inside the grid), all interpolated from the same
+    8 coarse corners s - 1 and s (clamped). A uniform block copies its class; a mixed one
+    gathers its 8 corners once and gets its 8 fine voxels from one (8 x 8) product, `chunk`
+    blocks at a time (one float32 matrix product through numpy's BLAS, then the argmax).
+
     Fastest when the logits lie channel-last in memory ((K, X, Y, Z) as a transposed view of an
-    (X, Y, Z, K) array, as the pipeline's grid head writes them). The mixed blocks' voxels are
-    interpolated `chunk` at a time on `threads` threads (default: one per CPU; numpy releases
-    the GIL), each chunk writing its own voxels.
+    (X, Y, Z, K) array, as the pipeline's grid head writes them).
     """
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1 block, got {chunk}")
     cl = np.ascontiguousarray(np.moveaxis(coarse, 0, -1))  # (X, Y, Z, K), no copy if already
-    size = cl.shape[:3]
+    size, k = cl.shape[:3], cl.shape[3]
     label = cl.argmax(-1).astype(np.uint8)  # (X, Y, Z)
     padded = np.pad(label, 1, mode="edge")  # block s holds padded s and s + 1 on each axis
     corner = padded[:-1, :-1, :-1]  # (X + 1, Y + 1, Z + 1)
     uniform = np.ones(corner.shape, bool)
     for d in np.ndindex(2, 2, 2):
         uniform &= padded[tuple(slice(o, o + n + 1) for o, n in zip(d, size))] == corner
-    taps = [_axis_taps(n) for n in size]
-    blocks = np.ix_(*(t[0] for t in taps))
-    out = corner[blocks]  # (2X, 2Y, 2Z): each fine voxel's block class
-    mixed = np.flatnonzero(~uniform[blocks])  # fine voxels whose block is not uniform
-    fine = np.unravel_index(mixed, out.shape)
-    flat, rows = out.reshape(-1), cl.reshape(-1, cl.shape[3])  # rows: (X*Y*Z, K)
+    blocks = np.empty((*corner.shape, 8), np.uint8)  # each block's 8 fine voxels, (tx, ty, tz)
+    blocks[...] = corner[..., None]
+    flat_blocks = blocks.reshape(-1, 8)
+    mixed = np.flatnonzero(~uniform)
+    block_index = np.unravel_index(mixed, corner.shape)
     strides = (size[1] * size[2], size[2], 1)
-
-    def interpolate(a: int) -> None:
-        part = [f[a : a + chunk] for f in fine]
-        # per axis, the two (flat offset, weight) taps of each voxel
-        axes = [
-            ((lo[f] * st, w[f]), (hi[f] * st, 1 - w[f]))
-            for f, (_, lo, hi, w), st in zip(part, taps, strides)
-        ]
-        acc = 0
-        for (ox, wx), (oy, wy), (oz, wz) in itertools.product(*axes):
-            acc = acc + rows.take(ox + oy + oz, axis=0) * (wx * wy * wz)[:, None]  # (n, K)
-        flat[mixed[a : a + chunk]] = acc.argmax(1)
-
-    starts = range(0, len(mixed), chunk)
-    workers = threads or os.cpu_count() or 1
-    if workers > 1 and len(starts) > 1:
-        with ThreadPoolExecutor(min(workers, len(starts))) as pool:
-            list(pool.map(interpolate, starts))
-    else:
-        for a in starts:
-            interpolate(a)
-    return out
+    offsets = [_corner_offsets(n, st) for n, st in zip(size, strides)]  # per axis (2, n + 1)
+    rows = cl.reshape(-1, k)  # (X*Y*Z, K)
+    for a in range(0, len(mixed), chunk):
+        s = [i[a : a + chunk] for i in block_index]
+        taps = [o[:, si] for o, si in zip(offsets, s)]  # per axis (2, n)
+        corners = taps[0][:, None, None] + taps[1][None, :, None] + taps[2][None, None, :]
+        logits = rows.take(corners.reshape(-1), axis=0).reshape(8, -1)  # (8 corners, n * K)
+        fine = (BLOCK_WEIGHTS @ logits).reshape(8, -1, k)  # (8 fine voxels, n, K)
+        flat_blocks[mixed[a : a + chunk]] = fine.argmax(2).T
+    nx, ny, nz = size
+    full = blocks.reshape(nx + 1, ny + 1, nz + 1, 2, 2, 2).transpose(0, 3, 1, 4, 2, 5)
+    # fine index f = 2s + t - 1 along each axis: drop the half blocks' outer voxels
+    full = full.reshape(2 * nx + 2, 2 * ny + 2, 2 * nz + 2)
+    return np.ascontiguousarray(full[1:-1, 1:-1, 1:-1])

@@ -16,6 +16,7 @@ from pointocc.model.deploy import (
     DeployPointMLP,
     ErfGELU,
     deploy_swin,
+    run_grid_head,
     softplus,
 )
 from pointocc.model.projector import STAT_BLOCK, BatchStatNorm, point_mlp
@@ -24,7 +25,14 @@ from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.pipeline import projector_feed
 from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_tree
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
-from pointocc_runtime.sampling import axis_taps, grid_tables, point_tables
+from pointocc_runtime.sampling import (
+    SIDE_ROW_ALIGN,
+    axis_taps,
+    grid_chunks,
+    grid_tables,
+    point_tables,
+    side_rows_bound,
+)
 from pointocc_runtime.synthetic import toy_sweep
 
 #: float32 rewrites reorder sums and products; logits agree to a few ulps of their scale.
@@ -72,6 +80,45 @@ def test_grid_tables_are_separable_and_match_the_query_grid():
     per_point = point_tables(q, config)
     hw = per_point["hw_index"].reshape(nx * ny, nz, -1)
     assert np.array_equal(hw, np.broadcast_to(tables.columns["hw_index"][:, None], hw.shape))
+
+
+@pytest.mark.parametrize("chunk, static", [(256, False), (100, False), (100, True)])
+def test_grid_chunks_cover_every_column_once_and_keep_its_side_taps(chunk, static):
+    """Each call's dense side matrix over its local rows gives every column the weighted sum of
+    its own 4 taps (float64 here: the matrix form only reorders the sum), every column is
+    answered once, and a static head's calls all have its fixed shapes."""
+    config = get_config("nano-occ")
+    tables = grid_tables(config)
+    rows = side_rows_bound(config, chunk) if static else None
+    chunks = grid_chunks(tables, chunk, rows)
+    answered = np.concatenate([c.columns for c in chunks])
+    assert np.array_equal(np.sort(answered), np.arange(tables.num_columns))
+    assert sum(len(c.columns) < chunk for c in chunks) <= 1  # one short call at most
+    rng = np.random.default_rng(chunk)
+    table = rng.standard_normal((config.grid_size[1] + config.grid_size[0], 6))
+    index, weight = tables.columns["side_index"], tables.columns["side_weight"]
+    for c in chunks:
+        feed = c.feed
+        width = feed["side_rows"].shape[0]
+        assert width % SIDE_ROW_ALIGN == 0 and feed["side_matrix"].shape[1] == width
+        if static:
+            assert width == rows and len(feed["hw_index"]) == chunk
+        n = len(c.columns)
+        ours = feed["side_matrix"].astype(np.float64) @ table[feed["side_rows"]]
+        want = (table[index[c.columns]] * weight[c.columns, :, None].astype(np.float64)).sum(1)
+        np.testing.assert_allclose(ours[:n], want, rtol=0, atol=1e-12)
+        assert np.array_equal(feed["hw_index"][:n], tables.columns["hw_index"][c.columns])
+
+
+def test_compact_grid_chunks_read_few_table_rows_on_the_paper_grid():
+    """OpenOccupancy's 65,536 columns in calls of 256: the calls read under a quarter of the
+    rows that calls of consecutive columns read (48 against 282 on average, measured)."""
+    config = get_config("occ")
+    tables = grid_tables(config)
+    compact = [len(np.unique(c.feed["side_rows"])) for c in grid_chunks(tables, 256)]
+    index = tables.columns["side_index"]
+    consecutive = [len(np.unique(index[a : a + 256])) for a in range(0, len(index), 256)]
+    assert np.mean(compact) < np.mean(consecutive) / 4
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -231,8 +278,8 @@ def test_deployed_heads_equal_the_faithful_head(name):
         tables = [torch.from_numpy(v) for v in point_tables(queries, config).values()]
         assert rel(graphs["head"](*rows[:3], *tables), ref) < REL
         if config.task == "occ":
-            columns = [torch.from_numpy(v) for v in grid_tables(config).columns.values()]
-            grid = graphs["grid_head"](rows[0], *rows[3:], *columns)  # (X*Y, Z, classes)
+            chunks = grid_chunks(grid_tables(config), 256)
+            grid = run_grid_head(graphs["grid_head"], rows[0], rows[3], chunks)  # (X*Y, Z, K)
             coarse = model.occupancy_logits(tpv)  # (classes, X, Y, Z)
             ours = grid.permute(2, 0, 1).reshape(coarse.shape)
             assert rel(ours, coarse) < REL

@@ -50,11 +50,32 @@ def test_numpy_streamed_upsampling_matches_torch_trilinear(slab):
     fine = np.concatenate([parts[k] for k in sorted(parts)], axis=1)
     assert fine.shape == ref.shape
     assert np.abs(fine - ref).max() < 1e-5
-    labels = occupancy_argmax(coarse, slab, threads=2)  # chunks of `slab` voxels on 2 threads
-    assert np.array_equal(occupancy_argmax(coarse, slab, threads=1), labels)
+    labels = occupancy_argmax(coarse, slab)  # mixed blocks `slab` at a time
+    assert np.array_equal(occupancy_argmax(coarse), labels)
     top2 = np.sort(ref, axis=0)[-2:]
     clear = (top2[1] - top2[0]) > 1e-4
     assert np.array_equal(labels[clear], ref.argmax(0)[clear])
+
+
+def test_upsampling_argmax_copies_uniform_blocks_and_interpolates_mixed_ones():
+    """A volume of class slabs (most 2x2x2 blocks uniform) with noisy boundaries: the labels of
+    both kinds of block equal torch's trilinear argmax wherever its top two are 1e-4 apart."""
+    rng = np.random.default_rng(3)
+    shape = (17, 12, 10, 6)
+    coarse = rng.standard_normal(shape).astype(np.float32)
+    region = (np.arange(12)[:, None, None] // 4 + np.arange(10)[None, :, None] // 5) % 17
+    x, y, z = np.indices(shape[1:])
+    coarse[region[x, y, 0] + 1, x, y, z] += 6.0  # a clear winner per region
+    ref = F.interpolate(
+        torch.from_numpy(coarse)[None], scale_factor=2, mode="trilinear", align_corners=False
+    )[0].numpy()
+    labels = occupancy_argmax(coarse, chunk=7)
+    top2 = np.sort(ref, axis=0)[-2:]
+    clear = (top2[1] - top2[0]) > 1e-4
+    assert clear.mean() > 0.99
+    assert np.array_equal(labels[clear], ref.argmax(0)[clear])
+    assert labels.shape == (24, 20, 12) and labels.dtype == np.uint8
+    assert set(np.unique(labels)) == set(np.unique(region + 1))
 
 
 @pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
@@ -120,6 +141,15 @@ def test_an_incompatible_model_directory_is_refused(exported, tmp_path):
     (bad / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ModelDirError, match="version 2: .*without the original's floor.*Re-export"):
         read_model_dir(bad)
+    # version 3 differs in the grid head only: read for a segmentation model, refused for occupancy
+    manifest["format_version"] = 3
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    assert read_model_dir(bad).config.task == "seg"
+    manifest["config"]["task"] = "occ"
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelDirError, match="version 3: its grid head takes per-column.*Re-export"):
+        read_model_dir(bad)
+    manifest["config"]["task"] = "seg"
     # a config inside the manifest written with the old per-plane floor
     manifest["format_version"] = FORMAT_VERSION
     config = manifest["config"]

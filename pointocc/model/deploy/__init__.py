@@ -15,7 +15,7 @@ docs/graphs.md. The files mirror the faithful model:
 """
 
 from .encoder import DeployEncoder
-from .head import FoldedDecoder, GridHead, PointHead, softplus, tap_sum
+from .head import FoldedDecoder, GridHead, PointHead, run_grid_head, softplus, tap_sum
 from .projector import DeployPointMLP, DeployProjector, padded_sum
 from .split import SplitPlanes, SplitPointMLP, split_graphs
 from .swin import (
@@ -48,6 +48,7 @@ __all__ = [
     "conv1x1",
     "deploy_swin",
     "padded_sum",
+    "run_grid_head",
     "softplus",
     "split_graphs",
     "tap_sum",

@@ -13,7 +13,10 @@ What changes against the faithful head (docs/graphs.md, "Heads"):
   onnxruntime's CPU provider 2x slower than "split" (docs/performance.md). Beyond torch's
   threshold 20 either differs from torch's softplus by under 2e-9.
 - For the fixed occupancy grid (`GridHead`) the queries are separable: a column reads HW once
-  (9 taps) for all its heights and the per-frame grid table with 2 + 2 taps.
+  (9 taps) for all its heights and the per-frame grid table with 2 + 2 taps. A call's columns are
+  compact in (phi, rho), so they read few table rows (`pointocc_runtime.sampling.grid_chunks`):
+  the call gathers those once and applies every column's 4 taps as one dense matrix product,
+  instead of gathering 4 rows of Z x hidden floats per column.
 
 Proved by tests/test_deploy.py: `test_axis_taps_compose_upsampling_and_border_sampling`,
 `test_grid_tables_are_separable_and_match_the_query_grid`,
@@ -103,9 +106,10 @@ class PointHead(nn.Module):
 class GridHead(nn.Module):
     """The grid_head graph: logits of whole columns of the coarse occupancy grid.
 
-    The column tables are inputs (`pointocc_runtime.sampling.grid_tables`, computed once per
+    The column tables are inputs (`pointocc_runtime.sampling.grid_chunks`, computed once per
     model by the runtime); WD and DH come already at the grid's heights (`DeployEncoder`), so a
-    column reads 2 + 2 rows of (Z * hidden) from the grid table, and HW once (9 taps).
+    column is a weighted sum of 2 + 2 rows of (Z * hidden) of the grid table, taken over the
+    call's R rows as a (G, R) @ (R, Z * hidden) product, plus HW once (9 taps).
     """
 
     def __init__(self, config: PointOccConfig, head: TPVHead, form: str = "split"):
@@ -119,14 +123,25 @@ class GridHead(nn.Module):
         grid_table: Tensor,
         hw_index: Tensor,
         hw_weight: Tensor,
-        side_index: Tensor,
-        side_weight: Tensor,
+        side_rows: Tensor,
+        side_matrix: Tensor,
     ) -> Tensor:
         """HW rows + the per-frame grid table + taps of G columns -> logits (G, Z, classes)."""
         g, hidden = hw_index.shape[0], tpv_hw.shape[1]
-        side = tap_sum(grid_table, side_index, side_weight)  # (G, Z * hidden)
+        side = side_matrix @ grid_table[side_rows]  # (G, R) @ (R, Z * hidden)
         h = side.reshape(g, -1, hidden) + tap_sum(tpv_hw, hw_index, hw_weight).unsqueeze(1)
         return self.decode(h)  # (G, Z, classes)
+
+
+def run_grid_head(head: nn.Module, tpv_hw: Tensor, grid_table: Tensor, chunks) -> Tensor:
+    """A grid head module over all its calls (`pointocc_runtime.sampling.grid_chunks`): logits
+    (X*Y, Z, classes) of every column, in C order of (x, y)."""
+    parts = [(c.columns, head(tpv_hw, grid_table, *map(torch.from_numpy, c.feed.values())))
+             for c in chunks]  # fmt: skip
+    out = parts[0][1].new_empty(sum(len(c) for c, _ in parts), *parts[0][1].shape[1:])
+    for columns, logits in parts:
+        out[torch.from_numpy(columns)] = logits[: len(columns)]
+    return out
 
 
 __all__ = [
@@ -135,6 +150,7 @@ __all__ = [
     "GridHead",
     "PointHead",
     "native_softplus",
+    "run_grid_head",
     "softplus",
     "tap_sum",
 ]
