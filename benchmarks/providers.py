@@ -6,11 +6,11 @@ Every graph gets the inputs of one real frame (the CPU pipeline's own intermedia
 placements (onnxruntime's CPU provider fp32, OpenVINO fp32, OpenVINO bf16, and whatever
 `--placements` names), each in the form of the graph it runs in a pipeline (`FORM`: the heads'
 one-Softplus form on OpenVINO), run it alternately in one process, so they see the same
-machine state.
-Heads are timed per call on one full chunk and scaled to the frame's number of calls. Reports
-the median ms per frame, the ratio to the CPU provider and the largest difference from the CPU
-provider's output relative to its largest value. This is the measurement behind
-`pointocc_runtime.providers.PREFERRED`.
+machine state. The point head is timed on one full chunk and scaled to the frame's number of
+calls, the grid head on all of a frame's calls (each reads its own side rows). Reports the
+median ms per frame, the ratio to the CPU provider and the largest difference from the CPU
+provider's output (of the first call) relative to its largest value. This is the measurement
+behind `pointocc_runtime.providers.PREFERRED`.
 """
 
 from __future__ import annotations
@@ -30,23 +30,23 @@ from pointocc_runtime.sampling import point_tables
 from pointocc_runtime.session import GraphSession
 
 
-def frame_feeds(pipeline: Pipeline, points: np.ndarray) -> dict[str, tuple[dict, int]]:
-    """{graph: (feed of one call, calls per frame)} from one CPU run of the frame."""
+def frame_feeds(pipeline: Pipeline, points: np.ndarray) -> dict[str, tuple[list[dict], int]]:
+    """{graph: (feeds of the calls timed, times they repeat per frame)} from one CPU run of the
+    frame: the grid head's every call (their side rows differ), one call of the point head."""
     prepared = pipeline.prepare(points)
-    feeds = {"projector": (projector_feed(prepared), 1)}
-    planes = pipeline.sessions["projector"].run(feeds["projector"][0])
-    feeds["backbone"] = (dict(zip(PLANES, planes)), 1)
+    feeds = {"projector": ([projector_feed(prepared)], 1)}
+    planes = pipeline.sessions["projector"].run(feeds["projector"][0][0])
+    feeds["backbone"] = ([dict(zip(PLANES, planes))], 1)
     backbone = pipeline.sessions["backbone"]
-    tpv = dict(zip(backbone.contract.output_names, backbone.run(feeds["backbone"][0])))
+    tpv = dict(zip(backbone.contract.output_names, backbone.run(feeds["backbone"][0][0])))
     if pipeline.config.task == "occ":  # occupancy frames use the grid head only
-        chunks = pipeline.grid_chunks()
-        first = {**pipeline._feed("grid_head", tpv), **chunks[0].feed}  # a full call
-        feeds["grid_head"] = (first, len(chunks))
+        shared = pipeline._feed("grid_head", tpv)
+        feeds["grid_head"] = ([{**shared, **c.feed} for c in pipeline.grid_chunks()], 1)
         return feeds
     chunk = pipeline.model.query_chunk
     tables = point_tables(prepared.queries[:chunk], pipeline.config)
     head = {**pipeline._feed("head", tpv), **tables}
-    feeds["head"] = (head, -(-len(prepared.queries) // chunk))
+    feeds["head"] = ([head], -(-len(prepared.queries) // chunk))
     return feeds
 
 
@@ -76,7 +76,7 @@ def main() -> int:
     pipeline = Pipeline.from_dir(args.model, threads=args.threads)
     feeds = frame_feeds(pipeline, read_points(args.points))
     doc = {"model": args.model, "points": args.points, "runs": args.runs, "graphs": {}}
-    for graph, (feed, calls) in feeds.items():
+    for graph, (calls_fed, repeat) in feeds.items():
         contract = pipeline.model.contracts[graph]
         # each provider runs the form of the graph it would run in a pipeline (`FORM`)
         forms = {
@@ -89,13 +89,15 @@ def main() -> int:
             )
             for p in placements
         }  # fmt: skip
-        outputs = {k: s.run(feed) for k, s in sessions.items()}  # warm-up, and the outputs
+        # warm-up, and the outputs of the first call
+        outputs = {k: [s.run(f) for f in calls_fed][0] for k, s in sessions.items()}
         times: dict[str, list[float]] = {k: [] for k in sessions}
         for _ in range(args.runs):
             for k, s in sessions.items():
                 t0 = time.perf_counter()
-                s.run(feed)
-                times[k].append((time.perf_counter() - t0) * 1e3 * calls)
+                for f in calls_fed:
+                    s.run(f)
+                times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
         ref_key = placements[0].key
         ref = outputs[ref_key]
         row = {}
@@ -108,7 +110,7 @@ def main() -> int:
             row[k] = {"median_ms": med, "max_rel_vs_cpu": rel, "form": forms[k]}
         for k in row:
             row[k]["speedup_vs_cpu"] = row[ref_key]["median_ms"] / row[k]["median_ms"]
-        doc["graphs"][graph] = {"calls_per_frame": calls, **row}
+        doc["graphs"][graph] = {"calls_per_frame": len(calls_fed) * repeat, **row}
     if args.json:
         print(json.dumps(doc, indent=2))
         return 0

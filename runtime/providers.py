@@ -48,9 +48,10 @@ ORT_NAMES = {
 #: CPU provider (`python benchmarks/providers.py`; docs/performance.md). Every other graph stays on
 #: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.37-1.49x / 4.24-4.76x,
 #: projector 1.12-1.89x / 2.14-3.91x, the heads in their native form (`FORM`): point head 1.12x /
-#: 1.53x, grid head 1.33x / 0.87x (so with bf16 it runs at fp32, `FP32_ON`). The fp32 projector
-#: stays on cpu: its gain costs 1.26 GB of peak memory on `occ` (3.68 GB instead of 2.42 GB;
-#: 2.73 GB in bf16). CUDA and TensorRT are unmeasured: every graph they can hold.
+#: 1.53x, grid head 2.02x / 0.87x with its compact calls (so with bf16 it runs at fp32,
+#: `FP32_ON`). The fp32 projector stays on cpu: its gain costs 0.7-1.26 GB of peak memory on
+#: `occ` (3.35 GB instead of 2.64 GB with `pointocc infer`; 2.70 GB in bf16). CUDA and TensorRT
+#: are unmeasured: every graph they can hold.
 ALL_GRAPHS = ("projector", "backbone", "head", "grid_head")
 PREFERRED = {
     ("cpu", "fp32"): ALL_GRAPHS,
