@@ -43,6 +43,8 @@ OLDER = {
     3: "its grid head takes per-column side taps (side_index / side_weight), this version's the "
     "side rows of each call and a dense side matrix (side_rows / side_matrix)",
 }
+#: What else an older version's model needs, after its re-export.
+RETRAIN = {2: "; weights trained with that version's pooling need retraining to match the original"}
 #: Older versions whose graphs are this version's for some tasks: {version: those tasks}.
 SAME_FOR = {3: ("seg",)}
 
@@ -216,8 +218,8 @@ def read_model_dir(path: str | Path, verify: bool = True, unfinished: bool = Fal
     if version in OLDER:
         raise ModelDirError(
             f"{path} has model format version {version}: {OLDER[version]}. Re-export it with "
-            "this version of pointocc (`pointocc export --checkpoint ...`); weights trained with "
-            "that version's pooling need retraining to match the original"
+            "this version of pointocc (`pointocc export --checkpoint ...`)"
+            + RETRAIN.get(version, "")
         )
     if version != FORMAT_VERSION:
         raise ModelDirError(

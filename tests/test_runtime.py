@@ -147,8 +147,11 @@ def test_an_incompatible_model_directory_is_refused(exported, tmp_path):
     assert read_model_dir(bad).config.task == "seg"
     manifest["config"]["task"] = "occ"
     (bad / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelDirError, match="version 3: its grid head takes per-column.*Re-export"):
+    with pytest.raises(
+        ModelDirError, match="version 3: its grid head takes per-column.*Re-export"
+    ) as err:
         read_model_dir(bad)
+    assert "retraining" not in str(err.value)  # the weights are unchanged, only the graph
     manifest["config"]["task"] = "seg"
     # a config inside the manifest written with the old per-plane floor
     manifest["format_version"] = FORMAT_VERSION
