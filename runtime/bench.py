@@ -110,9 +110,11 @@ def with_throughput(doc: dict, macs: dict | None = None, peak: dict | None = Non
 
 def stage_peak(doc: dict, stage: str) -> str:
     """The matmul-peak key a stage is compared with: that of its graph's provider and precision
-    (the head stage: the head graph's), e.g. "onnxruntime_fp32" or "openvino_bf16"."""
-    placed = doc.get("runtime", {}).get("graphs", {}).get(stage)
-    return Placement(**placed).key if placed else Placement().key
+    (the head stage: the grid head's in an occupancy frame, which has an upsample stage, else the
+    point head's), e.g. "onnxruntime_fp32" or "openvino_bf16"."""
+    graph = "grid_head" if stage == "head" and "upsample" in doc.get("stages", {}) else stage
+    placed = doc.get("runtime", {}).get("graphs", {}).get(graph)  # also names the graph's form
+    return Placement(placed["provider"], placed["precision"]).key if placed else Placement().key
 
 
 def format_bench(doc: dict) -> str:

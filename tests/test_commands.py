@@ -313,6 +313,28 @@ def test_bench_occ_json_reports_every_stage(occ_dir, sweep_file, capsys):
     check_bench(doc, OCC_STAGES, len(read_nuscenes(sweep_file)), 2, rss_before)
 
 
+def test_bench_compares_each_stage_with_the_peak_of_its_provider_and_precision():
+    """`bench --peak`: a stage's GFLOP/s over the matmul peak of where its graph ran, read from
+    the report's runtime section (which also names each graph's form)."""
+    from pointocc_runtime.bench import with_throughput
+
+    doc = {
+        "stages": {"backbone": {"p50_ms": 1000.0}, "head": {"p50_ms": 500.0}},
+        "runtime": {"graphs": {
+            "backbone": {"provider": "openvino", "precision": "bf16", "form": None},
+            "head": {"provider": "openvino", "precision": "fp32", "form": "native"},
+        }},
+    }  # fmt: skip
+    peak = {"onnxruntime_fp32": 100.0, "openvino_fp32": 200.0, "openvino_bf16": 800.0}
+    out = with_throughput(doc, {"backbone": 200e9, "head": 25e9}, peak)
+    assert out["gflop_per_s"] == {"backbone": 400.0, "head": 100.0}
+    assert out["fraction_of_peak"] == {"backbone": 0.5, "head": 0.5}
+    # an occupancy frame's head stage is the grid head (kept at fp32 here)
+    doc["stages"]["upsample"] = {"p50_ms": 10.0}
+    doc["runtime"]["graphs"]["grid_head"] = {"provider": "cpu", "precision": "fp32", "form": None}
+    assert with_throughput(doc, {"head": 25e9}, peak)["fraction_of_peak"]["head"] == 0.5 * 2
+
+
 def test_bench_with_torch_reports_the_speedup(seg_dir, sweep_file, capsys):
     """`bench --torch --json` on nano-seg adds torch_total_ms {p50, p90} and speedup_vs_torch =
     torch p50 / onnx p50."""
