@@ -18,7 +18,14 @@ from .config import PLANES, PointOccConfig
 from .contract import SPLIT_GRAPHS, GraphContract
 from .model_dir import ModelDir, ModelDirError, read_model_dir
 from .pooling import FIXED_TREE_POINTS
-from .preprocess import DEFAULT_BOUNDS, PointBounds, PreparedPoints, drop_invalid, prepare_points
+from .preprocess import (
+    DEFAULT_BOUNDS,
+    PointBounds,
+    PreparedPoints,
+    drop_invalid,
+    pool_trees,
+    prepare_points,
+)
 from .providers import graph_forms, resolve_placement, versions
 from .sampling import GridChunk, GridTables, grid_chunks, grid_tables, point_tables
 from .session import GraphSession
@@ -85,17 +92,19 @@ def expand(values: np.ndarray, keep: np.ndarray, fill) -> np.ndarray:
 
 
 def projector_feed(
-    prepared: PreparedPoints, contract: GraphContract | None = None
+    prepared: PreparedPoints, contract: GraphContract | None = None, workers: int | None = None
 ) -> dict[str, np.ndarray]:
     """The projector graph's inputs, in contract order; `contract` (the model's) is checked for
-    a fixed-width last pooling level that a slot of this sweep overflows."""
+    a fixed-width last pooling level that a slot of this sweep overflows. The planes' pooling
+    trees are built on up to `workers` threads (`preprocess.pool_trees`)."""
+    trees = pool_trees(prepared, workers)
     feed = {"features": prepared.features}
     fixed = {s.name: s.shape[1] for s in contract.inputs if isinstance(s.shape[-1], int)} if (
         contract is not None
     ) else {}  # fmt: skip
     for p in PLANES:
-        slots = prepared.slots[p]
-        for i, level in enumerate(slots.tree.levels, start=1):
+        slots, tree = prepared.slots[p], trees[p]
+        for i, level in enumerate(tree.levels, start=1):
             name = f"{p}_level{i}"
             if name in fixed and level.shape[1] != fixed[name]:
                 raise ValueError(
@@ -105,7 +114,7 @@ def projector_feed(
                     "whose projector takes any number"
                 )
             feed[name] = level
-        feed[f"{p}_rows"] = slots.tree.rows
+        feed[f"{p}_rows"] = tree.rows
         feed[f"{p}_cells"] = slots.cells
     return feed
 
@@ -258,7 +267,9 @@ class Pipeline:
         return (kept, keep) if self.dropped else (points, None)
 
     def prepare(self, points: np.ndarray) -> PreparedPoints:
-        return self._timed("preprocess", lambda: prepare_points(points, self.config, self.bounds))
+        return self._timed(
+            "preprocess", lambda: prepare_points(points, self.config, self.bounds, self.threads)
+        )
 
     def split_chunk(self, points: int) -> int | None:
         """Points per chunk of the split projector for a sweep of `points`, or None: whole."""
@@ -276,7 +287,7 @@ class Pipeline:
                 "projector", lambda: split_planes(self.run_graph, prepared, self.config, chunk)
             )
         contract = self.model.contracts["projector"]
-        feed = self._timed("preprocess", lambda: projector_feed(prepared, contract))
+        feed = self._timed("preprocess", lambda: projector_feed(prepared, contract, self.threads))
         return self._timed("projector", lambda: self.sessions["projector"].run(feed))
 
     def tpv(self, prepared: PreparedPoints) -> dict[str, np.ndarray]:

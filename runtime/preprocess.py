@@ -20,13 +20,19 @@ projector does the same pooling by a tree of gathers built from point_slot (`poo
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TypeVar
 
 import numpy as np
 
 from .config import PLANE_AXES, PLANES, PointOccConfig
 from .pooling import PoolTree, pool_tree
+
+T = TypeVar("T")
 
 #: Points are clipped into [min, max - CLIP_EPS] before binning (the original's margin).
 CLIP_EPS = 1e-3
@@ -56,14 +62,21 @@ class PointBounds:
 
     def invalid(self, points: np.ndarray) -> np.ndarray:
         """bool [N]: rows beyond the bounds or not finite, on the input's own dtype (before any
-        cast to float32 could turn a large float64 into inf)."""
-        bad = ~np.isfinite(points).all(axis=1)
+        cast to float32 could turn a large float64 into inf).
+
+        One pass per column: a NaN fails every comparison and an Inf every finite bound, so
+        only a column whose bound is infinite needs its own finiteness test.
+        """
+        cols = points.T  # (C, N) views of the columns
+        limits = [(-self.max_coordinate, self.max_coordinate)] * 3 + [self.intensity]
+        limits += [(-self.max_fifth, self.max_fifth)] * (points.shape[1] - 4)
+        good = np.ones(points.shape[0], bool)
         with np.errstate(invalid="ignore"):
-            bad |= (np.abs(points[:, :3]) > self.max_coordinate).any(axis=1)
-            bad |= (points[:, 3] < self.intensity[0]) | (points[:, 3] > self.intensity[1])
-            if points.shape[1] > 4:
-                bad |= np.abs(points[:, 4]) > self.max_fifth
-        return bad
+            for col, (lo, hi) in zip(cols, limits):
+                good &= (col >= lo) & (col <= hi)
+                if not (np.isfinite(lo) and np.isfinite(hi)):
+                    good &= np.isfinite(col)
+        return ~good
 
     def describe(self, points: np.ndarray, bad: np.ndarray) -> str:
         """What the invalid rows hold, for the error message."""
@@ -139,6 +152,36 @@ class PreparedPoints:
     @property
     def num_points(self) -> int:
         return int(self.features.shape[0])
+
+
+_EXECUTORS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def per_plane(fn: Callable[[str], T], workers: int | None = None) -> dict[str, T]:
+    """{plane: fn(plane)} for the three planes, up to `workers` at a time (None: one per core;
+    1: in turn). The planes' index bookkeeping is whole-array numpy (sorts, gathers, cumulative
+    sums), which releases the GIL, so the planes overlap on threads."""
+    workers = min(len(PLANES), workers or os.cpu_count() or 1)
+    if workers <= 1:
+        return {p: fn(p) for p in PLANES}
+    key = (os.getpid(), workers)  # a forked child (a data loader worker) needs its own threads
+    if key not in _EXECUTORS:
+        _EXECUTORS[key] = ThreadPoolExecutor(workers, thread_name_prefix="pointocc-planes")
+    return dict(zip(PLANES, _EXECUTORS[key].map(fn, PLANES)))
+
+
+def pool_trees(prepared: PreparedPoints, workers: int | None = None) -> dict[str, PoolTree]:
+    """Every plane's pooling tree (`PlaneSlots.tree`), the missing ones built concurrently
+    (`per_plane`) and cached on their slots as the property would cache them (its own lock
+    would build them one after the other)."""
+
+    def build(plane: str) -> PoolTree:
+        slots = prepared.slots[plane]
+        if "tree" not in vars(slots):
+            vars(slots)["tree"] = pool_tree(slots.point_slot, len(slots.cells), slots.groups)
+        return slots.tree
+
+    return per_plane(build, workers)
 
 
 def check_points(points: np.ndarray, bounds: PointBounds | None = DEFAULT_BOUNDS) -> np.ndarray:
@@ -226,7 +269,10 @@ def to_cell_units(polar: np.ndarray, config: PointOccConfig) -> np.ndarray:
 
 
 def prepare_points(
-    points: np.ndarray, config: PointOccConfig, bounds: PointBounds | None = DEFAULT_BOUNDS
+    points: np.ndarray,
+    config: PointOccConfig,
+    bounds: PointBounds | None = DEFAULT_BOUNDS,
+    workers: int | None = None,
 ) -> PreparedPoints:
     """Raw points -> features, cell indices, head queries and per-plane scatter slots.
 
@@ -234,6 +280,7 @@ def prepare_points(
         points: float [N, 4] or [N, 5] in the LiDAR frame (x right, y forward, z up).
         config: the model's config (its partition and groups).
         bounds: points beyond these are refused (`check_points`).
+        workers: threads for the three planes' slots (`per_plane`; None: one per core).
 
     Returns:
         PreparedPoints with N rows, in the order of the input.
@@ -248,7 +295,7 @@ def prepare_points(
         [polar - centre, polar, pts[:, :2].astype(np.float64), pts[:, 3:5].astype(np.float64)],
         axis=1,
     ).astype(np.float32)  # (N, 10)
-    slots = {p: plane_slots(cell, p, config) for p in PLANES}
+    slots = per_plane(lambda p: plane_slots(cell, p, config), workers)
     return PreparedPoints(features, cell, units.astype(np.float32), slots)
 
 

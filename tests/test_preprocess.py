@@ -15,7 +15,14 @@ import numpy as np
 import pytest
 
 from pointocc_runtime import PointsError, check_points, get_config, prepare_points
-from pointocc_runtime.preprocess import occupancy_queries
+from pointocc_runtime.pooling import pool_tree
+from pointocc_runtime.preprocess import (
+    DEFAULT_BOUNDS,
+    FINITE_ONLY,
+    PointBounds,
+    occupancy_queries,
+    pool_trees,
+)
 
 #: Float32 outputs are float64 results rounded once to float32 (relative error <= 2^-24); numpy's
 #: arctan2 and math.atan2 may differ by one float64 ulp. 1e-6 covers both with margin.
@@ -434,3 +441,59 @@ def test_occupancy_queries_outer_ring_fraction(occ_queries):
     assert abs(outer - (1 - math.pi * r_outer**2 / 102.4**2)) < bound
     assert abs(clipped - (1 - math.pi * 50.0**2 / 102.4**2)) < bound
     assert 0.235 < clipped < 0.267
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_planes_on_threads_give_the_serial_slots_and_trees(workers):
+    """The planes' slots and pooling trees built on `workers` threads (`per_plane`,
+    `pool_trees`) are exactly those built one plane after the other (workers = 1)."""
+    config = get_config("nano-occ")
+    points = sweep(config, n=4000, seed=3)
+    serial = prepare_points(points, config, workers=1)
+    threaded = prepare_points(points, config, workers=workers)
+    trees = pool_trees(threaded, workers)
+    for plane in PLANE_AXES:
+        one, other = serial.slots[plane], threaded.slots[plane]
+        np.testing.assert_array_equal(other.point_slot, one.point_slot, err_msg=plane)
+        np.testing.assert_array_equal(other.cells, one.cells, err_msg=plane)
+        expect = pool_tree(one.point_slot, len(one.cells), one.groups)
+        assert trees[plane] is other.tree  # cached on the slots, as the property caches
+        assert len(trees[plane].levels) == len(expect.levels)
+        for got, want in zip(trees[plane].levels, expect.levels):
+            np.testing.assert_array_equal(got, want, err_msg=plane)
+        np.testing.assert_array_equal(trees[plane].rows, expect.rows, err_msg=plane)
+
+
+def reference_invalid(points: np.ndarray, bounds: PointBounds) -> np.ndarray:
+    """Row by row: a row is invalid if any value is NaN or Inf or beyond its bound."""
+    out = []
+    for row in points.tolist():
+        bad = not all(math.isfinite(v) for v in row)
+        bad |= any(abs(v) > bounds.max_coordinate for v in row[:3])
+        bad |= not bounds.intensity[0] <= row[3] <= bounds.intensity[1]
+        bad |= len(row) > 4 and abs(row[4]) > bounds.max_fifth
+        out.append(bad)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("columns", [4, 5])
+def test_invalid_rows_match_a_row_by_row_reference(dtype, columns):
+    """`PointBounds.invalid` (one pass per column) flags exactly the rows the row-wise reference
+    flags: NaN, +-Inf and values just past or on each bound, under finite bounds, infinite ones
+    (finiteness only) and half-infinite ones."""
+    rng = np.random.default_rng(columns)
+    points = rng.uniform(-1200, 1200, (400, columns)).astype(dtype)
+    points[:, 3] = rng.uniform(-5, 260, 400)
+    specials = [np.nan, np.inf, -np.inf, 1000.0, -1000.0, 1000.5, 255.0, 0.0, -0.5, 3.0]
+    hit = rng.random(points.shape) < 0.08
+    points[hit] = rng.choice(specials, int(hit.sum()))
+    for bounds in (
+        DEFAULT_BOUNDS,
+        FINITE_ONLY,
+        PointBounds(3.0, (0.0, 255.0), 3.0),
+        PointBounds(np.inf, (0.0, np.inf), 1000.0),
+    ):
+        np.testing.assert_array_equal(
+            bounds.invalid(points), reference_invalid(points, bounds), err_msg=str(bounds)
+        )
