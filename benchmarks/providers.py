@@ -40,8 +40,8 @@ def frame_feeds(pipeline: Pipeline, points: np.ndarray) -> dict[str, tuple[list[
     backbone = pipeline.sessions["backbone"]
     tpv = dict(zip(backbone.contract.output_names, backbone.run(feeds["backbone"][0][0])))
     if pipeline.config.task == "occ":  # occupancy frames use the grid head only
-        shared = pipeline._feed("grid_head", tpv)
-        feeds["grid_head"] = ([{**shared, **c.feed} for c in pipeline.grid_chunks()], 1)
+        tables = tpv["tpv_hw"], tpv["grid_table"]
+        feeds["grid_head"] = ([c.inputs(*tables) for c in pipeline.grid_chunks()], 1)
         return feeds
     chunk = pipeline.model.query_chunk
     tables = point_tables(prepared.queries[:chunk], pipeline.config)

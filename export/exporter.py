@@ -46,7 +46,7 @@ from pointocc_runtime.model_dir import (
 )
 from pointocc_runtime.pipeline import Pipeline, padded, projector_feed
 from pointocc_runtime.preprocess import PreparedPoints, prepare_points
-from pointocc_runtime.sampling import grid_chunks, grid_tables, point_tables, side_rows_bound
+from pointocc_runtime.sampling import grid_chunks, grid_tables, point_tables, row_bounds
 from pointocc_runtime.synthetic import toy_sweep
 
 from .checks import check_graph
@@ -158,9 +158,9 @@ def graph_examples(
     }
     if config.task == "occ":
         g = grid_chunk if static_head else min(grid_chunk, DEFAULT_GRID_CHUNK)
-        rows = side_rows_bound(config, g) if static_head else None
+        rows = row_bounds(config, g) if static_head else None
         first = grid_chunks(grid_tables(config), g, rows)[0]  # a full call of g columns
-        examples["grid_head"] = [tpv[0], *tpv[3:]] + tensors(first.feed)
+        examples["grid_head"] = tensors(first.inputs(tpv[0].numpy(), tpv[3].numpy()))
     # the split projector: its traces do not depend on the values, only on the shapes
     stats = [torch.full((w,), v) for w in NORM_WIDTHS for v in (0.0, 1.0)]  # mean, var
     for i in range(len(NORM_WIDTHS)):

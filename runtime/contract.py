@@ -12,10 +12,11 @@ Graphs (R_p = rows of plane p after the neck, U/2 * V/2; H = the head's hidden w
                occupancy models grid_table [phi + rho, Z * H]                     (static)
     head       tpv_*, {p}_index [Q, T_p] i64, {p}_weight [Q, T_p] f32 -> logits [Q, classes]
                (Q dynamic, or fixed to the query chunk in the static variant)
-    grid_head  occupancy models only: tpv_hw, grid_table, hw_index / hw_weight [G, 9] (G columns
-               of the coarse grid), side_rows [R] i64 (the grid table rows they read),
-               side_matrix [G, R] f32 (their side taps over those rows)
-               -> logits [G, Z, classes]     (G, R dynamic, or fixed in the static variant)
+    grid_head  occupancy models only, per call of G columns of the coarse grid: the rows of the
+               frame's tables they read, hw_table [R_hw, H] (of tpv_hw) and side_table
+               [R, Z * H] (of grid_table); hw_index / hw_weight [G, 9] (positions in hw_table),
+               side_matrix [G, R] f32 (their side taps over side_table)
+               -> logits [G, Z, classes]   (G, R_hw, R dynamic, or fixed in the static variant)
     head.native, grid_head.native: the same contracts, softplus as one ONNX operator (`FORMS`)
 
 The split projector (`SPLIT_GRAPHS`: the projector's function over chunks of n points, for sweeps
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 
 from .config import PLANE_AXES, PLANES, PointOccConfig
 from .pooling import ARITY, POOL_DEPTH
-from .sampling import side_rows_bound, tap_count
+from .sampling import row_bounds, tap_count
 
 #: The graphs a model directory must hold; occupancy models have all four, segmentation models
 #: no grid_head (`graph_names`).
@@ -196,17 +197,18 @@ def contracts(
     }
     if occ:
         g: int | str = static_grid_chunk if static_grid_chunk else "G"
-        r: int | str = side_rows_bound(config, g) if isinstance(g, int) else "R"
+        r_hw, r = row_bounds(config, g) if isinstance(g, int) else ("R_hw", "R")
         t = tap_count(n_rho) * tap_count(n_phi)
         columns = [
+            TensorSpec("hw_table", "float32", (r_hw, hidden)),
+            TensorSpec("side_table", "float32", (r, z * hidden)),
             TensorSpec("hw_index", "int64", (g, t)),
             TensorSpec("hw_weight", "float32", (g, t)),
-            TensorSpec("side_rows", "int64", (r,)),
             TensorSpec("side_matrix", "float32", (g, r)),
         ]
         out["grid_head"] = GraphContract(
             "grid_head",
-            (tpv[0], *grid, *columns),
+            tuple(columns),
             (TensorSpec("logits", "float32", (g, z, config.num_classes)),),
         )
     return {**out, **split_contracts(config, planes)}

@@ -34,19 +34,23 @@ FORMAT = "pointocc-model"
 #: Bumped whenever a graph's contract, the manifest layout or the function the graphs compute
 #: changes incompatibly. 3: every plane's pooling floored at 0, as the original's spconv pool.
 #: 4: the grid head takes each call's side rows and a dense side matrix (`sampling.grid_chunks`).
-FORMAT_VERSION = 4
+#: 5: the grid head takes only the rows of the frame's tables that a call reads.
+FORMAT_VERSION = 5
 #: Why each older version is refused, beyond its number.
 OLDER = {
     2: "its projector pools the HW plane (and, for segmentation, every plane) without the "
     "original's floor at 0, so it computes another function than the original and than this "
     "version",
     3: "its grid head takes per-column side taps (side_index / side_weight), this version's the "
-    "side rows of each call and a dense side matrix (side_rows / side_matrix)",
+    "rows of the frame's tables that each call reads and a dense side matrix (hw_table, "
+    "side_table, side_matrix)",
+    4: "its grid head takes the frame's whole tables (tpv_hw, grid_table) in every call, this "
+    "version's only the rows that the call reads (hw_table, side_table)",
 }
 #: What else an older version's model needs, after its re-export.
 RETRAIN = {2: "; weights trained with that version's pooling need retraining to match the original"}
 #: Older versions whose graphs are this version's for some tasks: {version: those tasks}.
-SAME_FOR = {3: ("seg",)}
+SAME_FOR = {3: ("seg",), 4: ("seg",)}
 
 
 class ModelDirError(ValueError):

@@ -343,9 +343,10 @@ class Pipeline:
 
     def grid_chunks(self, chunk: int | None = None) -> list[GridChunk]:
         """The grid head's calls of `chunk` columns (default: the model's grid chunk; a static
-        grid head's fixed count), computed on first use per size."""
-        spec = {s.name: s for s in self.model.contracts["grid_head"].inputs}["side_rows"]
-        rows = spec.shape[0] if isinstance(spec.shape[0], int) else None
+        grid head's fixed count and rows), computed on first use per size."""
+        shape = {s.name: s.shape for s in self.model.contracts["grid_head"].inputs}
+        fixed = (shape["hw_table"][0], shape["side_table"][0])
+        rows = fixed if all(isinstance(r, int) for r in fixed) else None
         step = self._fixed("grid_head") or chunk or self.model.grid_chunk
         if step not in self._grid_chunks:
             self._grid_chunks[step] = grid_chunks(self.grid, step, rows)
@@ -357,12 +358,18 @@ class Pipeline:
             raise ValueError(f"{self.model.path} has no grid_head graph (a segmentation model)")
         nz, k = self.config.occ_coarse_size[2], self.config.num_classes
         out = np.empty((self.grid.num_columns, nz, k), np.float32)
-        session, feed = self.sessions["grid_head"], self._feed("grid_head", tpv)
-        chunks = self.grid_chunks(chunk)
+        session, chunks = self.sessions["grid_head"], self.grid_chunks(chunk)
+        tables = tpv["tpv_hw"], tpv["grid_table"]
+        # every call gathers its table rows into the same two arrays (fresh ones per call cost
+        # page faults)
+        scratch = (
+            np.empty((max(len(c.hw_rows) for c in chunks), tables[0].shape[1]), np.float32),
+            np.empty((max(len(c.side_rows) for c in chunks), tables[1].shape[1]), np.float32),
+        )
 
         def run_all():
             for c in chunks:
-                feed.update(c.feed)
+                feed = c.inputs(*tables, out=scratch)
                 out[c.columns] = session.run(feed)[0][: len(c.columns)]
             return out
 

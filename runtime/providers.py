@@ -48,10 +48,10 @@ ORT_NAMES = {
 #: CPU provider (`python benchmarks/providers.py`; docs/performance.md). Every other graph stays on
 #: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.37-1.49x / 4.24-4.76x,
 #: projector 1.12-1.89x / 2.14-3.91x, the heads in their native form (`FORM`): point head 1.12x /
-#: 1.53x, grid head 2.02x / 0.87x with its compact calls (so with bf16 it runs at fp32,
-#: `FP32_ON`). The fp32 projector stays on cpu: its gain costs 0.7-1.26 GB of peak memory on
-#: `occ` (3.35 GB instead of 2.64 GB with `pointocc infer`; 2.70 GB in bf16). CUDA and TensorRT
-#: are unmeasured: every graph they can hold.
+#: 1.53x, grid head 1.94x / 3.27x (its calls take only the table rows they read; given the
+#: frame's whole tables its bf16 was 0.87x). The fp32 projector stays on cpu: its gain costs
+#: 0.7-1.26 GB of peak memory on `occ` (3.35 GB instead of 2.64 GB with `pointocc infer`;
+#: 2.70 GB in bf16). CUDA and TensorRT are unmeasured: every graph they can hold.
 ALL_GRAPHS = ("projector", "backbone", "head", "grid_head")
 PREFERRED = {
     ("cpu", "fp32"): ALL_GRAPHS,
@@ -68,11 +68,6 @@ PREFERRED = {
 #: faster than the one Softplus (10.5 ns a value; docs/performance.md). Unmeasured providers
 #: run the default form.
 FORM = {"openvino": "native"}
-#: Graphs a provider name alone places on that provider at fp32 although a reduced precision
-#: was asked, because the reduced precision measured slower there than fp32 on the same
-#: provider: OpenVINO's bf16 grid head (0.87x the CPU provider's fp32) against its fp32 one
-#: (1.33x). A graph=provider spec applies the asked precision to every graph it places.
-FP32_ON = {("openvino", "bf16"): ("grid_head",)}
 #: What to install for each provider.
 INSTALL = {
     "openvino": "pip install 'pointocc[openvino]' (the onnxruntime-ep-openvino plugin)",
@@ -168,17 +163,13 @@ def resolve_placement(
     spec: str | dict[str, str] | None, precision: str | None, graphs: tuple[str, ...]
 ) -> dict[str, Placement]:
     """{graph: Placement}: providers from the spec; `precision` (None: fp32) applies to every graph
-    whose provider runs it, the others stay fp32 (and, for a provider name alone, the graphs
-    `FP32_ON` lists, where the reduced precision measured slower). A reduced precision that no
-    graph's provider runs is an error, never ignored."""
+    whose provider runs it, the others stay fp32. A reduced precision that no graph's provider
+    runs is an error, never ignored."""
     precision = precision or "fp32"
     names = parse_placement(spec, graphs, precision)
-    alone = isinstance(spec, str) and spec.strip() in PROVIDERS  # a provider name alone
     out = {}
     for graph, name in names.items():
         p = precision if precision in PRECISIONS[name] else "fp32"
-        if alone and graph in FP32_ON.get((name, precision), ()):
-            p = "fp32"
         out[graph] = Placement(name, p)
     if precision != "fp32" and all(pl.precision == "fp32" for pl in out.values()):
         Placement(next(iter(names.values()), "cpu"), precision)  # raises with the reason
@@ -303,7 +294,6 @@ def versions(placements: dict[str, Placement]) -> dict[str, str]:
 
 __all__ = [
     "FORM",
-    "FP32_ON",
     "INSTALL",
     "PRECISIONS",
     "PREFERRED",

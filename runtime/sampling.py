@@ -26,9 +26,9 @@ from .preprocess import occupancy_queries
 
 #: Taps per axis of the composed upsample + sample.
 AXIS_TAPS = 3
-#: A grid_head call's local side rows are padded to a multiple of this many (`grid_chunks`), so
-#: providers that prepare a kernel per input shape see a few shapes, not one per call.
-SIDE_ROW_ALIGN = 16
+#: A grid_head call's rows of each table (`grid_chunks`) are padded to a multiple of this many,
+#: so providers that prepare a kernel per input shape see a few shapes, not one per call.
+ROW_ALIGN = 16
 
 
 def tap_count(n: int) -> int:
@@ -151,19 +151,55 @@ class GridTables:
 
 @dataclass(frozen=True)
 class GridChunk:
-    """One grid_head call: the columns it answers and its inputs.
+    """One grid_head call: the columns it answers, the rows of the frame's tables they read, and
+    their taps over those rows.
 
     Attributes:
         columns: (G',) int64 flat column ids (C order of (x, y)); the call's first G' outputs.
-        feed: hw_index / hw_weight [G, 9] (as `GridTables.columns`), side_rows [R] (the grid
-            table rows that the chunk's columns read, ascending, padded with repeats of the
-            first) and side_matrix [G, R] (each column's 4 side taps as a dense row over them:
-            side = side_matrix @ grid_table[side_rows]). G = G' except for a static head's
-            last chunk, padded with copies of its first column.
+        hw_rows: (R_hw,) int64 rows of tpv_hw that the columns read, ascending, padded with
+            repeats of the first.
+        side_rows: (R,) int64 rows of the grid table, the same way.
+        feed: hw_index / hw_weight [G, 9] (as `GridTables.columns`, the index a position in
+            hw_rows) and side_matrix [G, R] (each column's 4 side taps as a dense row over
+            side_rows). G = G' except for a static head's last chunk, padded with copies of its
+            first column.
     """
 
     columns: np.ndarray
+    hw_rows: np.ndarray
+    side_rows: np.ndarray
     feed: dict[str, np.ndarray]
+
+    def inputs(
+        self,
+        tpv_hw: np.ndarray,
+        grid_table: np.ndarray,
+        out: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> dict[str, np.ndarray]:
+        """The call's grid_head inputs, in contract order: its rows of the frame's tables,
+        hw_table = tpv_hw[hw_rows] (R_hw, H) and side_table = grid_table[side_rows]
+        (R, Z * H), then its taps. `out`: scratch arrays with at least R_hw and R rows to
+        gather into (the tables are then views of them), reused from call to call."""
+        if out is None:
+            tables = tpv_hw[self.hw_rows], grid_table[self.side_rows]
+        else:
+            tables = tuple(
+                np.take(src, rows, axis=0, out=buf[: len(rows)], mode="clip")  # in range
+                for src, rows, buf in zip((tpv_hw, grid_table), (self.hw_rows, self.side_rows), out)
+            )
+        return {"hw_table": tables[0], "side_table": tables[1], **self.feed}
+
+
+def local_rows(index: np.ndarray, width: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, position): the distinct rows that `index` reads, ascending and padded with repeats
+    of the first to `width` (None: the next multiple of ROW_ALIGN), and each entry of `index`
+    as a position in them."""
+    local = np.unique(index)
+    width = width if width is not None else -(-len(local) // ROW_ALIGN) * ROW_ALIGN
+    if len(local) > width:
+        raise ValueError(f"a grid_head call reads {len(local)} rows of a table, more than {width}")
+    rows = np.concatenate([local, np.repeat(local[:1], width - len(local))])
+    return rows.astype(np.int64), np.searchsorted(local, index).astype(np.int64)
 
 
 def compact_groups(position: np.ndarray, size: int) -> list[np.ndarray]:
@@ -195,47 +231,48 @@ def side_groups(tables: GridTables, chunk: int) -> list[np.ndarray]:
     return compact_groups(position, chunk)
 
 
-def grid_chunks(tables: GridTables, chunk: int, rows: int | None = None) -> list[GridChunk]:
+def grid_chunks(
+    tables: GridTables, chunk: int, rows: tuple[int, int] | None = None
+) -> list[GridChunk]:
     """The grid head's calls: columns in compact groups of `chunk` (`compact_groups`), each with
-    its local side rows and dense side matrix.
+    the rows of tpv_hw and of the grid table it reads (`local_rows`) and its taps over them.
 
     Args:
         tables: the grid's tables.
         chunk: columns per call.
-        rows: a static head's fixed R (`side_rows_bound`); its last chunk is also padded to
-            `chunk` columns. None: R per call, rounded up to SIDE_ROW_ALIGN.
+        rows: a static head's fixed (R_hw, R) (`row_bounds`); its last chunk is also padded to
+            `chunk` columns. None: both per call, rounded up to ROW_ALIGN.
     """
-    index, weight = tables.columns["side_index"], tables.columns["side_weight"]
+    columns = tables.columns
+    hw_width, side_width = rows if rows is not None else (None, None)
     out = []
     for cols in side_groups(tables, chunk):
         if rows is not None and len(cols) < chunk:
             cols_fed = np.concatenate([cols, np.repeat(cols[:1], chunk - len(cols))])
         else:
             cols_fed = cols
-        local = np.unique(index[cols_fed])
-        width = rows if rows is not None else -(-len(local) // SIDE_ROW_ALIGN) * SIDE_ROW_ALIGN
-        if len(local) > width:
-            raise ValueError(f"a grid_head call needs {len(local)} side rows, more than {width}")
-        side_rows = np.concatenate([local, np.repeat(local[:1], width - len(local))])
-        slot = np.searchsorted(local, index[cols_fed])  # (G, 4) positions in side_rows
+        hw_rows, hw_index = local_rows(columns["hw_index"][cols_fed], hw_width)  # (G, 9)
+        side_rows, side_slot = local_rows(columns["side_index"][cols_fed], side_width)  # (G, 4)
         feed = {
-            "hw_index": tables.columns["hw_index"][cols_fed],
-            "hw_weight": tables.columns["hw_weight"][cols_fed],
-            "side_rows": side_rows.astype(np.int64),
-            "side_matrix": dense(slot, weight[cols_fed], width),
+            "hw_index": hw_index,
+            "hw_weight": columns["hw_weight"][cols_fed],
+            "side_matrix": dense(side_slot, columns["side_weight"][cols_fed], len(side_rows)),
         }
-        out.append(GridChunk(cols.astype(np.int64), feed))
+        out.append(GridChunk(cols.astype(np.int64), hw_rows, side_rows, feed))
     return out
 
 
 @lru_cache(maxsize=8)
-def side_rows_bound(config: PointOccConfig, chunk: int) -> int:
-    """The most side rows any call of `chunk` columns reads, rounded up to SIDE_ROW_ALIGN: a
-    static grid head's fixed R."""
+def row_bounds(config: PointOccConfig, chunk: int) -> tuple[int, int]:
+    """The most rows of tpv_hw and of the grid table that any call of `chunk` columns reads,
+    each rounded up to ROW_ALIGN: a static grid head's fixed (R_hw, R)."""
     tables = grid_tables(config)
-    index = tables.columns["side_index"]
-    most = max(len(np.unique(index[c])) for c in side_groups(tables, chunk))
-    return -(-most // SIDE_ROW_ALIGN) * SIDE_ROW_ALIGN
+    groups = side_groups(tables, chunk)
+    most = [
+        max(len(np.unique(tables.columns[name][c])) for c in groups)
+        for name in ("hw_index", "side_index")
+    ]
+    return tuple(-(-m // ROW_ALIGN) * ROW_ALIGN for m in most)
 
 
 def grid_tables(config: PointOccConfig) -> GridTables:
@@ -261,7 +298,7 @@ def grid_tables(config: PointOccConfig) -> GridTables:
 
 
 __all__ = [
-    "SIDE_ROW_ALIGN",
+    "ROW_ALIGN",
     "GridChunk",
     "GridTables",
     "axis_taps",
@@ -269,11 +306,12 @@ __all__ = [
     "dense",
     "grid_chunks",
     "grid_tables",
+    "local_rows",
     "plane_taps",
     "point_tables",
     "sample_taps",
+    "row_bounds",
     "side_groups",
-    "side_rows_bound",
     "tap_count",
     "upsample_matrix",
 ]

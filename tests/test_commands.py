@@ -329,7 +329,7 @@ def test_bench_compares_each_stage_with_the_peak_of_its_provider_and_precision()
     out = with_throughput(doc, {"backbone": 200e9, "head": 25e9}, peak)
     assert out["gflop_per_s"] == {"backbone": 400.0, "head": 100.0}
     assert out["fraction_of_peak"] == {"backbone": 0.5, "head": 0.5}
-    # an occupancy frame's head stage is the grid head (kept at fp32 here)
+    # an occupancy frame's head stage is the grid head (on cpu at fp32 in this report)
     doc["stages"]["upsample"] = {"p50_ms": 10.0}
     doc["runtime"]["graphs"]["grid_head"] = {"provider": "cpu", "precision": "fp32", "form": None}
     assert with_throughput(doc, {"head": 25e9}, peak)["fraction_of_peak"]["head"] == 0.5 * 2

@@ -26,12 +26,12 @@ from pointocc_runtime.pipeline import projector_feed
 from pointocc_runtime.pooling import ARITY, POOL_DEPTH, pool_tree
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
 from pointocc_runtime.sampling import (
-    SIDE_ROW_ALIGN,
+    ROW_ALIGN,
     axis_taps,
     grid_chunks,
     grid_tables,
     point_tables,
-    side_rows_bound,
+    row_bounds,
 )
 from pointocc_runtime.synthetic import toy_sweep
 
@@ -83,31 +83,38 @@ def test_grid_tables_are_separable_and_match_the_query_grid():
 
 
 @pytest.mark.parametrize("chunk, static", [(256, False), (100, False), (100, True)])
-def test_grid_chunks_cover_every_column_once_and_keep_its_side_taps(chunk, static):
-    """Each call's dense side matrix over its local rows gives every column the weighted sum of
-    its own 4 taps (float64 here: the matrix form only reorders the sum), every column is
-    answered once, and a static head's calls all have its fixed shapes."""
+def test_grid_chunks_cover_every_column_once_and_keep_its_taps(chunk, static):
+    """Each call's rows of the two tables and its taps over them give every column the weighted
+    sums of its own 9 HW taps and 4 side taps (float64 here: the matrix form only reorders the
+    sum), every column is answered once, and a static head's calls all have its fixed shapes."""
     config = get_config("nano-occ")
     tables = grid_tables(config)
-    rows = side_rows_bound(config, chunk) if static else None
+    rows = row_bounds(config, chunk) if static else None
     chunks = grid_chunks(tables, chunk, rows)
     answered = np.concatenate([c.columns for c in chunks])
     assert np.array_equal(np.sort(answered), np.arange(tables.num_columns))
     assert sum(len(c.columns) < chunk for c in chunks) <= 1  # one short call at most
     rng = np.random.default_rng(chunk)
-    table = rng.standard_normal((config.grid_size[1] + config.grid_size[0], 6))
-    index, weight = tables.columns["side_index"], tables.columns["side_weight"]
+    n_rho, n_phi, _ = config.grid_size
+    tpv_hw = rng.standard_normal((n_rho // 2 * n_phi // 2, 5))
+    table = rng.standard_normal((n_phi + n_rho, 6))
+    cols = tables.columns
     for c in chunks:
-        feed = c.feed
-        width = feed["side_rows"].shape[0]
-        assert width % SIDE_ROW_ALIGN == 0 and feed["side_matrix"].shape[1] == width
+        feed, inputs = c.feed, c.inputs(tpv_hw, table)
+        assert list(inputs) == ["hw_table", "side_table", "hw_index", "hw_weight", "side_matrix"]
+        width = len(c.side_rows)
+        assert width % ROW_ALIGN == 0 and len(c.hw_rows) % ROW_ALIGN == 0
+        assert feed["side_matrix"].shape[1] == width
         if static:
-            assert width == rows and len(feed["hw_index"]) == chunk
+            assert (len(c.hw_rows), width) == rows and len(feed["hw_index"]) == chunk
         n = len(c.columns)
-        ours = feed["side_matrix"].astype(np.float64) @ table[feed["side_rows"]]
-        want = (table[index[c.columns]] * weight[c.columns, :, None].astype(np.float64)).sum(1)
-        np.testing.assert_allclose(ours[:n], want, rtol=0, atol=1e-12)
-        assert np.array_equal(feed["hw_index"][:n], tables.columns["hw_index"][c.columns])
+        side = feed["side_matrix"].astype(np.float64) @ inputs["side_table"]
+        taps = cols["side_weight"][c.columns, :, None].astype(np.float64)
+        want = (table[cols["side_index"][c.columns]] * taps).sum(1)
+        np.testing.assert_allclose(side[:n], want, rtol=0, atol=1e-12)
+        hw = inputs["hw_table"][feed["hw_index"][:n]]  # (n, 9, 5), the columns' own HW rows
+        np.testing.assert_array_equal(hw, tpv_hw[cols["hw_index"][c.columns]])
+        assert np.array_equal(feed["hw_weight"][:n], cols["hw_weight"][c.columns])
 
 
 def test_compact_grid_chunks_read_few_table_rows_on_the_paper_grid():
@@ -115,7 +122,7 @@ def test_compact_grid_chunks_read_few_table_rows_on_the_paper_grid():
     rows that calls of consecutive columns read (48 against 282 on average, measured)."""
     config = get_config("occ")
     tables = grid_tables(config)
-    compact = [len(np.unique(c.feed["side_rows"])) for c in grid_chunks(tables, 256)]
+    compact = [len(np.unique(c.side_rows)) for c in grid_chunks(tables, 256)]
     index = tables.columns["side_index"]
     consecutive = [len(np.unique(index[a : a + 256])) for a in range(0, len(index), 256)]
     assert np.mean(compact) < np.mean(consecutive) / 4

@@ -26,7 +26,7 @@ from pointocc_runtime.contract import (
 from pointocc_runtime.model_dir import read_model_dir, sha256_file
 from pointocc_runtime.pipeline import Pipeline, projector_feed
 from pointocc_runtime.preprocess import prepare_points
-from pointocc_runtime.sampling import point_tables, side_rows_bound
+from pointocc_runtime.sampling import point_tables, row_bounds
 from pointocc_runtime.split import chunk_bounds, pooled_slots, sweep_statistics
 from pointocc_runtime.synthetic import toy_sweep
 
@@ -60,7 +60,8 @@ BOUNDARIES = {
         "projector.dh": [1, 32, 16, 128], "projector.hw_rows": ["M_hw", 4],
         "backbone.tpv_hw": [3072, 64], "backbone.tpv_wd": [384, 64], "backbone.tpv_dh": [512, 64],
         "backbone.grid_table": [224, 512], "head.logits": ["Q", 17],
-        "grid_head.side_rows": ["R"], "grid_head.side_matrix": ["G", "R"],
+        "grid_head.hw_table": ["R_hw", 64], "grid_head.side_table": ["R", 512],
+        "grid_head.side_matrix": ["G", "R"],
         "grid_head.logits": ["G", 8, 17],
         "point_features.point_features": ["n", 32], "planes.wd_grouped": ["M_wd", 128],
         "planes.hw": [1, 32, 128, 96],
@@ -162,7 +163,7 @@ def test_every_graph_passes_checker_lint_and_contract(exported, name):
         "N", *levels("hw"), "M_hw", *levels("wd"), "M_wd", *levels("dh"), "M_dh"
     )  # fmt: skip
     assert dynamic["backbone"] == () and dynamic["head"] == ("Q",)
-    assert dynamic.get("grid_head", ("G", "R")) == ("G", "R")
+    assert dynamic.get("grid_head", ("R_hw", "R", "G")) == ("R_hw", "R", "G")
     assert dynamic["point_stats0"] == dynamic["point_features"] == ("n",)
     assert dynamic["planes"] == ("M_hw", "M_wd", "M_dh")
 
@@ -333,8 +334,10 @@ def test_static_grid_head_pads_the_last_chunk_and_changes_no_label(exported, tmp
     # 128 x 128 = 16384 columns = 5 chunks of 3000 + a padded one
     export_model(model, static_dir, grid_chunk=3000, static_head=True, weights=weights, log=print)
     static = Pipeline.from_dir(static_dir)
-    rows = side_rows_bound(model.config, 3000)  # the most side rows any call of 3000 reads
-    assert static.model.contracts["grid_head"].inputs[-1].shape == (3000, rows)
+    hw_rows, rows = row_bounds(model.config, 3000)  # the most rows any call of 3000 reads
+    inputs = {s.name: s.shape for s in static.model.contracts["grid_head"].inputs}
+    assert inputs["hw_table"] == (hw_rows, 64) and inputs["side_table"] == (rows, 8 * 64)
+    assert inputs["side_matrix"] == (3000, rows)
     points = toy_sweep(4000, seed=5)
     a_labels, a_logits = static.occupancy(points, return_coarse=True)
     b_labels, b_logits = Pipeline.from_dir(dynamic_dir).occupancy(points, return_coarse=True)
@@ -365,10 +368,7 @@ def test_reference_evaluator_agrees_with_onnxruntime_on_every_graph(exported, na
         **point_tables(prepared.queries[:300], config),
     }
     if config.task == "occ":
-        feeds["grid_head"] = {
-            "tpv_hw": rows["tpv_hw"], "grid_table": rows["grid_table"],
-            **pipe.grid_chunks(50)[0].feed,
-        }  # fmt: skip
+        feeds["grid_head"] = pipe.grid_chunks(50)[0].inputs(rows["tpv_hw"], rows["grid_table"])
     bounds = chunk_bounds(prepared.num_points, 700)
     stats = sweep_statistics(pipe.run_graph, prepared.features, bounds)
     for i in range(4):

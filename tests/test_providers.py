@@ -59,17 +59,16 @@ def test_placement_specs(spec, graphs, expected):
 
 
 def test_a_provider_alone_places_what_it_measured_faster_at_that_precision():
-    """OpenVINO's bf16 projector is 2-4x faster; its fp32 one gains less and costs memory; its
-    bf16 grid head is slower than its fp32 one, which the provider alone therefore keeps."""
+    """OpenVINO's bf16 projector is 2-4x faster; its fp32 one gains less and costs memory, so
+    the provider alone leaves it on cpu at fp32 and places every graph at bf16."""
     assert parse_placement("openvino", SEG, "bf16") == dict.fromkeys(SEG, "openvino")
     assert parse_placement("openvino", SEG, "fp32")["projector"] == "cpu"
-    placed = resolve_placement("openvino", "bf16", OCC)
-    assert placed["grid_head"] == Placement("openvino", "fp32")
-    assert placed["backbone"] == placed["head"] == Placement("openvino", "bf16")
-    # an explicit spec applies the asked precision to every graph it places
-    assert resolve_placement("*=openvino", "bf16", OCC)["grid_head"] == Placement(
-        "openvino", "bf16"
+    assert resolve_placement("openvino", "bf16", OCC) == dict.fromkeys(
+        OCC, Placement("openvino", "bf16")
     )
+    placed = resolve_placement("openvino", "fp32", OCC)
+    assert placed["projector"] == Placement("cpu", "fp32")
+    assert placed["grid_head"] == placed["backbone"] == Placement("openvino", "fp32")
 
 
 @pytest.mark.parametrize(

@@ -141,17 +141,20 @@ def test_an_incompatible_model_directory_is_refused(exported, tmp_path):
     (bad / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ModelDirError, match="version 2: .*without the original's floor.*Re-export"):
         read_model_dir(bad)
-    # version 3 differs in the grid head only: read for a segmentation model, refused for occupancy
-    manifest["format_version"] = 3
-    (bad / "manifest.json").write_text(json.dumps(manifest))
-    assert read_model_dir(bad).config.task == "seg"
-    manifest["config"]["task"] = "occ"
-    (bad / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(
-        ModelDirError, match="version 3: its grid head takes per-column.*Re-export"
-    ) as err:
-        read_model_dir(bad)
-    assert "retraining" not in str(err.value)  # the weights are unchanged, only the graph
+    # versions 3 and 4 differ in the grid head only: read for a segmentation model, refused for
+    # occupancy with what changed
+    for version, changed in ((3, "per-column side taps"), (4, "the frame's whole tables")):
+        manifest["format_version"] = version
+        manifest["config"]["task"] = "seg"
+        (bad / "manifest.json").write_text(json.dumps(manifest))
+        assert read_model_dir(bad).config.task == "seg"
+        manifest["config"]["task"] = "occ"
+        (bad / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(
+            ModelDirError, match=f"version {version}: its grid head takes {changed}.*Re-export"
+        ) as err:
+            read_model_dir(bad)
+        assert "retraining" not in str(err.value)  # the weights are unchanged, only the graph
     manifest["config"]["task"] = "seg"
     # a config inside the manifest written with the old per-plane floor
     manifest["format_version"] = FORMAT_VERSION

@@ -14,9 +14,12 @@ What changes against the faithful head (docs/graphs.md, "Heads"):
   threshold 20 either differs from torch's softplus by under 2e-9.
 - For the fixed occupancy grid (`GridHead`) the queries are separable: a column reads HW once
   (9 taps) for all its heights and the per-frame grid table with 2 + 2 taps. A call's columns are
-  compact in (phi, rho), so they read few table rows (`pointocc_runtime.sampling.grid_chunks`):
-  the call gathers those once and applies every column's 4 taps as one dense matrix product,
-  instead of gathering 4 rows of Z x hidden floats per column.
+  compact in (phi, rho), so they read few rows of either table
+  (`pointocc_runtime.sampling.grid_chunks`): the runtime hands each call only those rows, and
+  the call applies every column's 4 side taps as one dense matrix product, instead of gathering
+  4 rows of Z x hidden floats per column. A call's inputs are then small, so a provider that
+  converts its inputs to a reduced precision on every call (OpenVINO in bf16) converts those
+  rows only, not the whole frame's tables.
 
 Proved by tests/test_deploy.py: `test_axis_taps_compose_upsampling_and_border_sampling`,
 `test_grid_tables_are_separable_and_match_the_query_grid`,
@@ -106,10 +109,11 @@ class PointHead(nn.Module):
 class GridHead(nn.Module):
     """The grid_head graph: logits of whole columns of the coarse occupancy grid.
 
-    The column tables are inputs (`pointocc_runtime.sampling.grid_chunks`, computed once per
-    model by the runtime); WD and DH come already at the grid's heights (`DeployEncoder`), so a
-    column is a weighted sum of 2 + 2 rows of (Z * hidden) of the grid table, taken over the
-    call's R rows as a (G, R) @ (R, Z * hidden) product, plus HW once (9 taps).
+    A call takes the rows of the frame's tables that its columns read
+    (`pointocc_runtime.sampling.GridChunk.inputs`): hw_table of tpv_hw and side_table of the
+    grid table (WD and DH already at the grid's heights, `DeployEncoder`). A column is a
+    weighted sum of 2 + 2 rows of (Z * hidden) of side_table, taken over the call's R rows as a
+    (G, R) @ (R, Z * hidden) product, plus HW once (9 taps of hw_table).
     """
 
     def __init__(self, config: PointOccConfig, head: TPVHead, form: str = "split"):
@@ -119,25 +123,26 @@ class GridHead(nn.Module):
 
     def forward(
         self,
-        tpv_hw: Tensor,
-        grid_table: Tensor,
+        hw_table: Tensor,
+        side_table: Tensor,
         hw_index: Tensor,
         hw_weight: Tensor,
-        side_rows: Tensor,
         side_matrix: Tensor,
     ) -> Tensor:
-        """HW rows + the per-frame grid table + taps of G columns -> logits (G, Z, classes)."""
-        g, hidden = hw_index.shape[0], tpv_hw.shape[1]
-        side = side_matrix @ grid_table[side_rows]  # (G, R) @ (R, Z * hidden)
-        h = side.reshape(g, -1, hidden) + tap_sum(tpv_hw, hw_index, hw_weight).unsqueeze(1)
+        """A call's table rows + the taps of its G columns -> logits (G, Z, classes)."""
+        g, hidden = hw_index.shape[0], hw_table.shape[1]
+        side = side_matrix @ side_table  # (G, R) @ (R, Z * hidden)
+        h = side.reshape(g, -1, hidden) + tap_sum(hw_table, hw_index, hw_weight).unsqueeze(1)
         return self.decode(h)  # (G, Z, classes)
 
 
 def run_grid_head(head: nn.Module, tpv_hw: Tensor, grid_table: Tensor, chunks) -> Tensor:
     """A grid head module over all its calls (`pointocc_runtime.sampling.grid_chunks`): logits
     (X*Y, Z, classes) of every column, in C order of (x, y)."""
-    parts = [(c.columns, head(tpv_hw, grid_table, *map(torch.from_numpy, c.feed.values())))
-             for c in chunks]  # fmt: skip
+    parts = []
+    for c in chunks:
+        tables = (tpv_hw[torch.from_numpy(c.hw_rows)], grid_table[torch.from_numpy(c.side_rows)])
+        parts.append((c.columns, head(*tables, *map(torch.from_numpy, c.feed.values()))))
     out = parts[0][1].new_empty(sum(len(c) for c, _ in parts), *parts[0][1].shape[1:])
     for columns, logits in parts:
         out[torch.from_numpy(columns)] = logits[: len(columns)]
