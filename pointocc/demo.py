@@ -21,7 +21,7 @@ from .data.synthetic import make_scene
 #: The paper-size models' speed-ups over PyTorch eager on the reference machine of
 #: docs/performance.md ("Speed"):
 #: (exact cpu fp32, fast openvino bf16), on the real 10-sweep cloud (occ) / key frame (seg).
-PAPER_SPEEDUPS = {"occ": (1.86, 6.25), "seg": (1.26, 5.88)}
+PAPER_SPEEDUPS = {"occ": (1.91, 5.29), "seg": (1.40, 5.20)}
 
 
 def demo_scene(config: PointOccConfig, seed: int, num_points: int | None):
