@@ -23,7 +23,13 @@ import torch
 from pointocc.model import PointOcc, occupancy_labels, projector_inputs
 from pointocc.model.deploy import run_grid_head
 from pointocc_runtime.config import PLANES
-from pointocc_runtime.contract import DEFAULT_GRID_CHUNK, NORM_WIDTHS, contracts, form_key
+from pointocc_runtime.contract import (
+    DEFAULT_GRID_CHUNK,
+    NORM_WIDTHS,
+    SPLIT_GRAPHS,
+    contracts,
+    form_key,
+)
 from pointocc_runtime.pipeline import Pipeline, labels_from_logits, projector_feed
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import grid_chunks, grid_tables, point_tables
@@ -251,7 +257,8 @@ def parity(
     used = {p["precision"] for p in runtime["graphs"].values()} | {model_precision}
     precision = "+".join(sorted(used - {"fp32"})) or "fp32"
     passed = passed and doc["rewrite"]["max_rel"] <= MAX_REL and deterministic and threads_equal
-    passed = passed and doc.get("split_projector", {"max_rel": 0.0})["max_rel"] <= MAX_REL
+    if not reduced & set(SPLIT_GRAPHS):  # a reduced split projector is judged by the labels
+        passed = passed and doc.get("split_projector", {"max_rel": 0.0})["max_rel"] <= MAX_REL
     return {
         **doc,
         "precision": precision,

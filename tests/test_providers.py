@@ -230,6 +230,22 @@ def test_parity_on_openvino_holds_the_exact_thresholds(exported, capsys):
 
 
 @needs_openvino
+def test_parity_with_every_graph_at_bf16_is_judged_by_its_labels(exported, capsys):
+    """`*=openvino` at bf16 puts the split projector's graphs at bf16 too: their planes then
+    differ from the whole-sweep projector's by bf16 rounding (above the exact 1e-4), and the
+    verdict rests on the reduced-precision label bar, as for every other bf16 graph."""
+    path, _ = exported("nano-occ")
+    code = cli(["parity", "--model", str(path), "--provider", "*=openvino", "--precision",
+                "bf16", "--repeats", "2", "--json"])  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    graphs = doc["runtime"]["graphs"]
+    assert all(graphs[g]["precision"] == "bf16" for g in SPLIT_GRAPHS)
+    assert doc["split_projector"]["max_rel"] > 1e-4  # really at bf16, not silently exact
+    assert doc["label_agreement"] >= 0.99
+    assert code == 0 and doc["passed"] and doc["precision"] == "bf16"
+
+
+@needs_openvino
 def test_openvino_runs_the_heads_native_softplus_and_both_forms_hold_parity(exported, capsys):
     """On OpenVINO the heads run their one-Softplus form (`FORM`); parity proves both forms
     there, each within the exact thresholds."""
