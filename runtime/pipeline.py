@@ -360,8 +360,8 @@ class Pipeline:
         out = np.empty((self.grid.num_columns, nz, k), np.float32)
         session, chunks = self.sessions["grid_head"], self.grid_chunks(chunk)
         tables = tpv["tpv_hw"], tpv["grid_table"]
-        # every call gathers its table rows into the same two arrays (fresh ones per call cost
-        # page faults)
+        # every call gathers its table rows into the same two arrays (a little faster than
+        # fresh arrays per call on the CPU provider, no different on OpenVINO)
         scratch = (
             np.empty((max(len(c.hw_rows) for c in chunks), tables[0].shape[1]), np.float32),
             np.empty((max(len(c.side_rows) for c in chunks), tables[1].shape[1]), np.float32),
