@@ -8,11 +8,12 @@ Prints the frame's mIoU every `--every` iterations and the wall time, and exits 
 mIoU reaches `--target` (a percentage). The frame is repeated `--every` times per epoch, so
 the trainer's end-of-epoch evaluation runs every `--every` iterations.
 
-Occupancy is fitted on the training grid: the head answers the grid coarsened by 2 and the loss
-compares it with the 2 x 2 x 2-reduced labels, so the overfit is measured there
-("training_grid" in `pointocc.evaluate`). The benchmark's full-grid mIoU is printed beside it,
-with what a perfect fit of the training grid scores on the full grid ("coarse_fit"): on a
-128 x 128 x 16 grid the coarsening alone keeps that near 50%.
+Occupancy is fitted on the training grid, the grid the head answers and the loss compares
+with the labels ("training_grid" in `pointocc.evaluate`), so the overfit is measured there.
+For nano-occ (occ_coarse_ratio 1) that is the full grid. At the paper's ratio 2 it is the grid
+coarsened by 2 against the 2 x 2 x 2-reduced labels; the benchmark's full-grid mIoU is printed
+beside it, with what a perfect fit of the training grid scores on the full grid ("coarse_fit"):
+on a 128 x 128 x 16 grid the coarsening alone keeps that near 50%.
 """
 
 from __future__ import annotations
@@ -118,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def coarse_fit_miou(occupancy, config) -> float | None:
     """The full-grid mIoU of a perfect fit of the training grid: no model involved."""
-    fit = coarse_fit_labels(training_labels(occupancy), config.num_classes, config.occ_coarse_ratio)
+    target = training_labels(occupancy, config.occ_coarse_ratio)
+    fit = coarse_fit_labels(target, config.num_classes, config.occ_coarse_ratio)
     cm = ConfusionMatrix(config.num_classes)
     cm.update(fit, occupancy, mask=occupancy != 255)
     return openoccupancy_metrics(cm)["miou"]

@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.perfect_fit:
 
         def predict_frame(frame):
-            target = training_labels(frame.occupancy)
+            target = training_labels(frame.occupancy, config.occ_coarse_ratio)
             return coarse_fit_labels(target, config.num_classes, config.occ_coarse_ratio)
 
     else:

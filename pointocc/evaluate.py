@@ -9,13 +9,14 @@ Occupancy also reports two figures beside the benchmark's (under "training_grid"
 asked, "coarse_fit"):
 
 - training_grid: the same metrics on the grid the head is trained on (coarsened by
-  occ_coarse_ratio), the argmax of the coarse logits against `reduce_labels_2x2x2` of the
-  ground truth. This is what the loss fits, so it is the measure of an overfit.
+  occ_coarse_ratio), the argmax of the coarse logits against `training_target` of the ground
+  truth (its 2 x 2 x 2 reduction at ratio 2). This is what the loss fits, so it is the measure
+  of an overfit. At ratio 1 (nano-occ) it is the benchmark's grid itself.
 - coarse_fit: the benchmark's metrics of a model whose coarse logits are exactly the one-hot
   training labels (255 read as empty), upsampled like a prediction. The full-grid score a
   perfect fit of the training target gets; thin structures (a one-voxel road) lose to the
   2 x 2 x 2 coarsening, so on small grids it is far below 100%. It is a reference, not a strict
-  bound: smooth logits can place a boundary inside a coarse voxel.
+  bound: smooth logits can place a boundary inside a coarse voxel. At ratio 1 it is 100%.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from pointocc_runtime.config import NUSCENES16_CLASSES
 from pointocc_runtime.pipeline import Pipeline, labels_from_logits
 from pointocc_runtime.preprocess import prepare_points
 
-from .losses import reduce_labels_2x2x2
+from .losses import training_target
 from .metrics import (
     GRID_LABELS,
     ConfusionMatrix,
@@ -67,12 +68,11 @@ def pipeline_predict(pipeline: Pipeline, points: np.ndarray, return_coarse: bool
     return pipeline.occupancy(points, return_coarse=return_coarse)
 
 
-def training_labels(occupancy: np.ndarray) -> np.ndarray:
+def training_labels(occupancy: np.ndarray, ratio: int) -> np.ndarray:
     """Full-grid occupancy labels uint8 (X, Y, Z) -> the head's training labels uint8
-    (X/2, Y/2, Z/2): `reduce_labels_2x2x2`, 255 = ignored."""
-    return (
-        reduce_labels_2x2x2(torch.from_numpy(occupancy.astype(np.int64))).numpy().astype(np.uint8)
-    )
+    (X/r, Y/r, Z/r) for a config's occ_coarse_ratio r: `training_target`, 255 = ignored."""
+    fine = torch.from_numpy(occupancy.astype(np.int64))
+    return training_target(fine, ratio).numpy().astype(np.uint8)
 
 
 def coarse_fit_labels(coarse_labels: np.ndarray, num_classes: int, ratio: int) -> np.ndarray:
@@ -113,7 +113,7 @@ def evaluate(
             pred, coarse = run(model, frame.points, return_coarse=True)
             known = frame.occupancy != 255
             cm.update(pred, frame.occupancy, mask=known)
-            target = training_labels(frame.occupancy)
+            target = training_labels(frame.occupancy, config.occ_coarse_ratio)
             cm_train.update(coarse.argmax(0).astype(np.uint8), target, mask=target != 255)
             if coarse_fit:
                 fit = coarse_fit_labels(target, config.num_classes, config.occ_coarse_ratio)

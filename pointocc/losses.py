@@ -4,7 +4,8 @@ LiDAR segmentation.
 Occupancy (OpenOccupancy): the head is trained at the coarse 256 x 256 x 20 grid against the fine
 512 x 512 x 40 labels reduced per 2 x 2 x 2 block (`reduce_labels_2x2x2`), with
 ``CE(ignore 255) + Lovasz-softmax + sem_scal + geo_scal``, each weight 1, in float32
-(`occupancy_loss`).
+(`occupancy_loss`). A config whose head answers the full grid (occ_coarse_ratio 1, nano-occ)
+trains against the fine labels themselves (`training_target`).
 
 Segmentation (nuScenes-lidarseg): ``Lovasz-softmax on the point logits (ignore 0) + CE on the
 logits of the occupied voxels (ignore 0)``, a voxel's target being the majority label of its
@@ -94,6 +95,31 @@ def reduce_labels_2x2x2(labels: Tensor) -> Tensor:
     return out[0] if unbatched else out
 
 
+def training_target(labels: Tensor, ratio: int) -> Tensor:
+    """Fine occupancy labels -> the labels of the grid the head answers, coarsened by `ratio`
+    (a config's occ_coarse_ratio): 2 -> `reduce_labels_2x2x2` (the original's rule), 1 -> the
+    labels themselves as int64, checked the same way.
+
+    Args:
+        labels: integer (X, Y, Z) or (B, X, Y, Z) labels in 0..255.
+        ratio: 1 or 2.
+    """
+    if ratio == 2:
+        return reduce_labels_2x2x2(labels)
+    if ratio != 1:
+        raise LabelError(f"occupancy labels can be coarsened by 1 or 2, not {ratio}")
+    if labels.dim() not in (3, 4) or labels.is_floating_point():
+        raise LabelError(
+            f"occupancy labels must be integer (X, Y, Z) or (B, X, Y, Z), got "
+            f"{tuple(labels.shape)} {labels.dtype}"
+        )
+    if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > 255):
+        raise LabelError(
+            f"occupancy labels must lie in 0..255, found {int(labels.min())}..{int(labels.max())}"
+        )
+    return labels.long()
+
+
 def _block_mode(blocks: Tensor) -> Tensor:
     """(N, 8) blocks with at least one non-empty voxel -> (N,) labels by the rule above."""
     occupied = blocks != OCC_EMPTY  # (N, 8)
@@ -165,7 +191,7 @@ def _flatten(scores: Tensor, labels: Tensor, ignore: int | None) -> tuple[Tensor
         raise LabelError(
             f"labels of shape {tuple(labels.shape)} do not match scores {tuple(scores.shape)}: "
             f"expected {tuple(expected)} (occupancy labels at the fine grid must be reduced "
-            "with reduce_labels_2x2x2 first)"
+            "to the head's grid first: training_target / reduce_labels_2x2x2)"
         )
     c = scores.shape[1]
     flat = scores.movedim(1, -1).reshape(-1, c)  # (N, C)
@@ -208,18 +234,18 @@ def _lovasz_grad(fg_sorted: Tensor) -> Tensor:
     """Gradient of the Lovasz extension of the Jaccard loss w.r.t. the sorted errors.
 
     Args:
-        fg_sorted: (P, C) float foreground indicators of each class, each column sorted by
+        fg_sorted: (K, P) float foreground indicators of K classes, each row sorted by
             decreasing error of that class.
 
     Returns:
-        (P, C): J(top-k) - J(top-(k-1)) per column, J(S) = 1 - |fg \\ S| / |fg u S| the Jaccard
+        (K, P): J(top-k) - J(top-(k-1)) per row, J(S) = 1 - |fg \\ S| / |fg u S| the Jaccard
         loss of predicting the k largest errors wrong (Berman et al. 2018, Alg. 1).
     """
-    gts = fg_sorted.sum(0)  # (C,)
-    intersection = gts - fg_sorted.cumsum(0)  # (P, C)
-    union = gts + (1.0 - fg_sorted).cumsum(0)  # (P, C), >= 1 everywhere
+    gts = fg_sorted.sum(1, keepdim=True)  # (K, 1)
+    intersection = gts - fg_sorted.cumsum(1)  # (K, P)
+    union = gts + (1.0 - fg_sorted).cumsum(1)  # (K, P), >= 1 everywhere
     jaccard = 1.0 - intersection / union
-    return torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]], 0)
+    return torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -238,7 +264,8 @@ def lovasz_softmax(
     Per class c: errors e_i = |[y_i = c] - p_i(c)| over the valid elements, sorted in decreasing
     order; loss_c = sum_k e_(k) * (J_k - J_(k-1)) with J_k the Jaccard loss of the k largest
     errors (the Lovasz extension of the Jaccard loss). The result is the mean of loss_c over the
-    chosen classes. All classes are sorted at once (one column each).
+    chosen classes. Only the chosen classes are sorted, all at once (one contiguous row each:
+    on 262k voxels of 17 classes that is 0.35 s against 0.55 s for columns, one CPU thread).
 
     Args:
         probs: (N, C) or (B, C, ...) probabilities (softmax of the logits).
@@ -254,18 +281,19 @@ def lovasz_softmax(
     if target.numel() == 0:
         return _zero(probs)
     c = flat.shape[1]
-    fg = F.one_hot(target, c).to(flat.dtype)  # (P, C)
-    errors = (fg - flat).abs()
-    errors_sorted, perm = errors.sort(dim=0, descending=True)  # (P, C) each
-    grad = _lovasz_grad(fg.gather(0, perm))  # constant: depends on the labels and the order only
-    per_class = (errors_sorted * grad).sum(0)  # (C,)
     if classes == "present":
-        per_class = per_class[fg.sum(0) > 0]
-    elif classes != "all":
-        per_class = per_class[torch.as_tensor(list(classes), dtype=torch.long, device=flat.device)]
-    if per_class.numel() == 0:
+        chosen = torch.bincount(target, minlength=c).nonzero().squeeze(1)  # (K,)
+    elif classes == "all":
+        chosen = torch.arange(c, device=flat.device)
+    else:
+        chosen = torch.as_tensor(list(classes), dtype=torch.long, device=flat.device)
+    if chosen.numel() == 0:
         return _zero(probs)
-    return per_class.mean()
+    fg = (target[None, :] == chosen[:, None]).to(flat.dtype)  # (K, P)
+    errors = (fg - flat.t()[chosen]).abs()  # (K, P), rows contiguous
+    errors_sorted, perm = errors.sort(dim=1, descending=True)  # (K, P) each
+    grad = _lovasz_grad(fg.gather(1, perm))  # constant: depends on the labels and the order only
+    return (errors_sorted * grad).sum(1).mean()
 
 
 def _sem_scal_from_probs(probs: Tensor, target: Tensor) -> Tensor:
@@ -384,7 +412,7 @@ def occupancy_loss_terms(logits: Tensor, labels: Tensor) -> dict[str, Tensor]:
 
     Args:
         logits: (B, C, X, Y, Z) logits at the coarse grid (float16 / bfloat16 are promoted).
-        labels: (B, X, Y, Z) coarse labels (`reduce_labels_2x2x2` of the fine ones): 0 empty,
+        labels: (B, X, Y, Z) labels of the head's grid (`training_target`): 0 empty,
             1..C-1 classes, 255 ignored by all four.
 
     Returns:
@@ -479,5 +507,6 @@ __all__ = [
     "segmentation_loss",
     "segmentation_loss_terms",
     "sem_scal_loss",
+    "training_target",
     "voxel_majority_labels",
 ]

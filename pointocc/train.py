@@ -43,8 +43,8 @@ from .data.sources import Frame
 from .evaluate import eval_document, evaluate
 from .losses import (
     occupancy_loss_terms,
-    reduce_labels_2x2x2,
     segmentation_loss_terms,
+    training_target,
     voxel_majority_labels,
 )
 from .metrics import format_table, save_json
@@ -152,7 +152,7 @@ def frame_tensors(
     queries = torch.from_numpy(prepared.queries).to(device)
     if config.task == "occ":
         occ = torch.from_numpy(occupancy.astype(np.int64))
-        targets = {"occupancy": reduce_labels_2x2x2(occ).to(device)}
+        targets = {"occupancy": training_target(occ, config.occ_coarse_ratio).to(device)}
     else:
         labels = torch.from_numpy(frame.point_labels.astype(np.int64))
         voxels, voxel_labels = voxel_majority_labels(torch.from_numpy(prepared.cell), labels)

@@ -113,8 +113,9 @@ class PointOccConfig:
         num_classes: logits per query (17 = empty/noise + nuScenes-16).
         occ_size: occupancy output grid [x, y, z] in voxels (OpenOccupancy: 512 x 512 x 40).
         occ_range: occupancy grid range (x_min, y_min, z_min, x_max, y_max, z_max), LiDAR frame.
-        occ_coarse_ratio: the head answers the grid coarsened by this factor; logits are then
-            upsampled trilinearly by it.
+        occ_coarse_ratio: the head answers the grid coarsened by this factor and is trained
+            there; logits are then upsampled trilinearly by it. 2 (the paper's) or 1 (the head
+            answers the full grid: nano-occ, whose 0.8 m voxels are four times the paper's 0.2 m).
         class_names, class_colours: the class set that travels with the config.
     """
 
@@ -238,6 +239,12 @@ class PointOccConfig:
                 f"num_classes = {self.num_classes} but {len(self.class_names)} class names and "
                 f"{len(self.class_colours)} colours were given"
             )
+        if self.occ_coarse_ratio not in (1, 2):
+            fail(
+                f"occ_coarse_ratio must be 2 (the paper's) or 1 (the head answers the full grid), "
+                f"got {self.occ_coarse_ratio}: the training labels and the upsampling exist for "
+                "those two"
+            )
         if any(n % self.occ_coarse_ratio for n in self.occ_size):
             fail(f"occ_size {self.occ_size} is not divisible by occ_coarse_ratio")
 
@@ -354,7 +361,11 @@ PRESETS: dict[str, PointOccConfig] = {
     # voxel of OpenOccupancy's: 2.0 rho cells, 0.41 phi cells (at 30 m) and 1.0 z cell per voxel
     # edge (occ: 1.9, 0.38, 0.8). The earlier 64 x 48 x 8 had occ-s's proportions (1.0, 0.2,
     # 0.5) and learnt less at about the same cost (docs/performance.md, "Training runs").
-    "nano-occ": _nano("nano-occ", "occ", (128, 96, 16), groups=4),
+    # Its head answers the full grid (occ_coarse_ratio 1): its voxels (0.8 x 0.8 x 0.5 m) are
+    # already coarser than occ's coarse grid (0.4 m), and coarsened once more a perfect fit of
+    # the training grid scores only 70% geometry IoU on synthetic scenes (a one-voxel road
+    # becomes two). occ's x2 upsampling is tested on its own and on a nano-occ at ratio 2.
+    "nano-occ": _nano("nano-occ", "occ", (128, 96, 16), groups=4).replace(occ_coarse_ratio=1),
     "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8),
     # nano-seg with SemanticKITTI's class set (train with semantickitti:PATH).
     "nano-seg-kitti": _nano("nano-seg-kitti", "seg", (64, 44, 16), groups=8).replace(

@@ -30,7 +30,7 @@ from .providers import graph_forms, resolve_placement, versions
 from .sampling import GridChunk, GridTables, grid_chunks, grid_tables, point_tables
 from .session import GraphSession
 from .split import POINT_CHUNK, SPLIT_ABOVE, split_planes
-from .upsample import occupancy_argmax
+from .upsample import grid_labels
 
 #: onnxruntime memory arena per graph (see `GraphSession`).
 ARENA = {
@@ -398,12 +398,12 @@ class Pipeline:
 
     def occupancy(self, points: np.ndarray, return_coarse: bool = False):
         """Occupancy labels uint8 (X, Y, Z), e.g. [512, 512, 40] with 0 = empty, streamed; and
-        the coarse logits if asked."""
-        if self.config.occ_coarse_ratio != 2:
-            raise ValueError("the streamed upsampling supports occ_coarse_ratio = 2 only")
+        the coarse logits if asked. The "upsample" stage is the x2 upsampling and argmax, or
+        the argmax alone where the head answers the full grid (occ_coarse_ratio 1)."""
         coarse = self.occupancy_logits(points)
         check_finite(coarse, "coarse voxels", axis=0)
-        labels = self._timed("upsample", lambda: occupancy_argmax(coarse))
+        ratio = self.config.occ_coarse_ratio
+        labels = self._timed("upsample", lambda: grid_labels(coarse, ratio))
         return (labels, coarse) if return_coarse else labels
 
     # -- streams -------------------------------------------------------------------------------

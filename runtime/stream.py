@@ -46,7 +46,7 @@ from .pipeline import check_finite, expand, labels_from_logits
 from .preprocess import PreparedPoints
 from .sweeps import DEFAULT_MAX_GAP_S, StampedSweep, SweepBuffer
 from .synthetic import toy_sweep
-from .upsample import occupancy_argmax
+from .upsample import grid_labels
 
 #: Earlier sweeps the training sources merge per task (`pointocc.data.sources`): the
 #: occupancy models take the key frame + 10 sweeps, the segmentation models the key frame only.
@@ -361,8 +361,6 @@ class _Stages:
         self.pipeline, self.buffer = pipeline, buffer
         self.task = pipeline.config.task
         if self.task == "occ":
-            if pipeline.config.occ_coarse_ratio != 2:
-                raise ValueError("the streamed upsampling supports occ_coarse_ratio = 2 only")
             _ = pipeline.grid  # the grid tables, built once here rather than inside a frame
 
     def front(self, sweep: StampedSweep, arrival: float, push_ms: float) -> _Front:
@@ -396,7 +394,7 @@ class _Stages:
             coarse = pipeline.grid_logits(tpv)
             check_finite(coarse, "coarse voxels", axis=0)
             t2 = time.perf_counter()
-            labels = occupancy_argmax(coarse)
+            labels = grid_labels(coarse, pipeline.config.occ_coarse_ratio)
             t3 = time.perf_counter()
             times["upsample"] = (t3 - t2) * 1e3
         times["backbone"], times["head"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3

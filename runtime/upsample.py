@@ -108,3 +108,14 @@ def occupancy_argmax(coarse: np.ndarray, chunk: int = 8192) -> np.ndarray:
     # fine index f = 2s + t - 1 along each axis: drop the half blocks' outer voxels
     full = full.reshape(2 * nx + 2, 2 * ny + 2, 2 * nz + 2)
     return np.ascontiguousarray(full[1:-1, 1:-1, 1:-1])
+
+
+def grid_labels(coarse: np.ndarray, ratio: int) -> np.ndarray:
+    """Logits of the head's grid (K, X, Y, Z) -> uint8 labels of the full grid for a config's
+    occ_coarse_ratio: 2 -> `occupancy_argmax` (x2 trilinear upsampling), 1 -> the argmax itself
+    (the head answered the full grid; the first of any tie, like argmax)."""
+    if ratio == 2:
+        return occupancy_argmax(coarse)
+    if ratio == 1:
+        return np.moveaxis(coarse, 0, -1).argmax(-1).astype(np.uint8)
+    raise ValueError(f"occupancy labels come from a grid coarsened by 1 or 2, not {ratio}")

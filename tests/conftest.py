@@ -18,7 +18,10 @@ def shared_file(folder: str, pattern: str) -> Path:
 
 @pytest.fixture(scope="session")
 def exported(tmp_path_factory):
-    """Export a nano preset once: exported(name) -> (model directory, PyTorch model)."""
+    """Export a nano preset once: exported(name) -> (model directory, PyTorch model).
+
+    "nano-occ@r2" is nano-occ with the paper's x2 coarse grid and upsampling (nano-occ's head
+    answers its full grid)."""
     from pointocc_export.exporter import export_model
     from pointocc_export.weights import build_model
     from pointocc_runtime.config import get_config
@@ -27,8 +30,12 @@ def exported(tmp_path_factory):
 
     def get(name: str):
         if name not in cache:
-            model, weights = build_model(get_config(name), None, seed=0)
-            out = tmp_path_factory.mktemp("models") / name
+            preset, _, ratio = name.partition("@r")
+            config = get_config(preset)
+            if ratio:
+                config = config.replace(occ_coarse_ratio=int(ratio))
+            model, weights = build_model(config, None, seed=0)
+            out = tmp_path_factory.mktemp("models") / name.replace("@", "-")
             export_model(model, out, weights=weights, log=lambda s: None)
             cache[name] = (out, model)
         return cache[name]

@@ -155,10 +155,10 @@ def test_eval_render_dir_draws_one_picture_per_frame(capsys, tmp_path, exported)
         "--render-dir", str(out), "--coarse-fit", "--json",
     )  # fmt: skip
     assert doc["task"] == "occ"
-    # the ONNX pipeline's coarse logits score the training grid; the perfect-fit reference of
-    # these two synthetic scenes is near 54% whatever the model
-    assert 0 <= doc["training_grid"]["geometry_iou"] <= 1
-    assert 0.45 <= doc["coarse_fit"]["miou"] <= 0.65
+    # the ONNX pipeline's logits score the training grid, which for nano-occ is the full grid;
+    # a perfect fit of it is the scene, whatever the model
+    assert doc["training_grid"] == {k: doc[k] for k in ("miou", "geometry_iou", "iou")}
+    assert doc["coarse_fit"]["miou"] == doc["coarse_fit"]["geometry_iou"] == 1.0
     assert sorted(p.name for p in out.iterdir()) == [
         "synthetic-1000000.png", "synthetic-1000001.png"
     ]  # fmt: skip

@@ -237,7 +237,8 @@ def test_infer_occ_npy_is_the_uint8_grid(occ_dir, sweep_file, tmp_path):
 
 def test_infer_occ_npz_with_logits_holds_labels_and_coarse_logits(occ_dir, sweep_file, tmp_path):
     """`infer --task occ --logits --out X.npz` stores exactly `labels` (128, 128, 16) uint8 and
-    `coarse_logits` (classes, 64, 64, 8) float32."""
+    `coarse_logits` float32, those of nano-occ's head grid: (classes, 128, 128, 16), its full
+    grid."""
     out = tmp_path / "grid.npz"
     argv = ["infer", "--model", occ_dir, "--points", sweep_file, "--task", "occ", "--logits"]
     rc, _, err = run_main([*argv, "--out", out])
@@ -246,7 +247,7 @@ def test_infer_occ_npz_with_logits_holds_labels_and_coarse_logits(occ_dir, sweep
         assert set(doc.files) == {"labels", "coarse_logits"}
         labels, coarse = doc["labels"], doc["coarse_logits"]
     assert labels.dtype == np.uint8 and labels.shape == (128, 128, 16)
-    assert coarse.dtype == np.float32 and coarse.shape == (17, 64, 64, 8)
+    assert coarse.dtype == np.float32 and coarse.shape == (17, 128, 128, 16)
 
 
 # -- parity --------------------------------------------------------------------------------------

@@ -57,6 +57,7 @@ def test_derived_plane_and_stage_shapes():
         ({"range_max": (0.0, 3.0, 3.0)}, "must exceed"),
         ({"num_classes": 20}, "class names"),
         ({"groups": 33}, "groups = 33"),
+        ({"occ_coarse_ratio": 4}, "occ_coarse_ratio must be 2 .* or 1"),
     ],
 )
 def test_bad_sizes_are_rejected_with_a_reason(changes, message):

@@ -12,7 +12,8 @@ from pointocc.model import PointOcc
 from pointocc_runtime.config import get_config
 from pointocc_runtime.synthetic import toy_sweep
 
-CONFIG = get_config("nano-occ")
+#: nano-occ with the paper's 2 x 2 x 2 coarsening (nano-occ itself answers the full grid)
+CONFIG = get_config("nano-occ").replace(occ_coarse_ratio=2)
 
 
 def blocky_scene(seed: int = 0) -> np.ndarray:
@@ -33,7 +34,7 @@ def test_training_labels_are_the_losses_reduction():
     fine = blocky_scene()
     fine[3, 4, 5] = 7  # one odd voxel in an empty block: no value twice -> 255
     expect = reduce_labels_2x2x2(torch.from_numpy(fine.astype(np.int64))).numpy()
-    got = training_labels(fine)
+    got = training_labels(fine, 2)
     assert got.dtype == np.uint8 and got.shape == (64, 64, 8)
     np.testing.assert_array_equal(got, expect)
     assert got[1, 2, 2] == 255
@@ -41,7 +42,7 @@ def test_training_labels_are_the_losses_reduction():
 
 def test_a_perfect_coarse_fit_of_a_blocky_scene_is_the_scene():
     fine = blocky_scene()
-    fit = coarse_fit_labels(training_labels(fine), CONFIG.num_classes, 2)
+    fit = coarse_fit_labels(training_labels(fine, 2), CONFIG.num_classes, 2)
     known = fine != 255
     np.testing.assert_array_equal(fit[known], fine[known])
     assert (fit[~known] == 0).all()  # 255 is read as empty
@@ -50,7 +51,7 @@ def test_a_perfect_coarse_fit_of_a_blocky_scene_is_the_scene():
 def test_a_small_box_loses_its_corners_to_the_upsampling():
     fine = blocky_scene()
     fine[80:86, 40:44, 8:10] = 4  # a 3 x 2 x 1-block box in empty space
-    fit = coarse_fit_labels(training_labels(fine), CONFIG.num_classes, 2)
+    fit = coarse_fit_labels(training_labels(fine, 2), CONFIG.num_classes, 2)
     assert fit[82, 41, 8] == 4  # inside: along x and y it has box on both sides
     assert fit[80, 40, 8] == 0  # its corner voxel weighs the box 0.75 x 0.75 x 0.75 < 1/2
     assert ((fit == 4) & (fine != 4)).sum() == 0  # the box never grows
@@ -59,7 +60,7 @@ def test_a_small_box_loses_its_corners_to_the_upsampling():
 def test_a_one_voxel_layer_is_thickened_by_the_coarse_grid():
     fine = np.zeros((128, 128, 16), np.uint8)
     fine[:, :, 0] = 11  # a road one voxel thick: its blocks hold 4 of 8 values -> 11
-    fit = coarse_fit_labels(training_labels(fine), CONFIG.num_classes, 2)
+    fit = coarse_fit_labels(training_labels(fine, 2), CONFIG.num_classes, 2)
     assert (fit[:, :, 0] == 11).all() and (fit[:, :, 1] == 11).all()
     assert (fit[:, :, 2:] == 0).all()
 
@@ -70,7 +71,7 @@ def test_evaluate_scores_the_training_grid_and_the_coarse_fit(monkeypatch):
     fine = np.zeros((128, 128, 16), np.uint8)
     fine[:, :, 0] = 11
     fine[40:46, 60:63, 1:4] = 4  # odd sizes: the coarse grid cannot hold it exactly
-    target = training_labels(fine)
+    target = training_labels(fine, 2)
     one_hot = np.eye(CONFIG.num_classes, dtype=np.float32)[np.where(target == 255, 0, target)]
     one_hot = np.moveaxis(one_hot, -1, 0)  # (17, 64, 64, 8)
 
@@ -85,6 +86,22 @@ def test_evaluate_scores_the_training_grid_and_the_coarse_fit(monkeypatch):
     assert grid["miou"] == 1.0 and grid["geometry_iou"] == 1.0
     assert result["coarse_fit"] == {k: result[k] for k in ("miou", "geometry_iou", "iou")}
     assert result["miou"] < 1.0  # the thin road and the odd box lose on the full grid
+
+
+def test_nano_occ_is_trained_and_scored_on_its_full_grid():
+    """nano-occ's head answers the full grid (occ_coarse_ratio 1): its training labels are the
+    ground truth, a perfect fit is the scene (unknown read as empty), and the training grid's
+    figures are the benchmark's."""
+    config = get_config("nano-occ")
+    assert config.occ_coarse_ratio == 1 and config.occ_coarse_size == config.occ_size
+    fine = blocky_scene()
+    fine[3, 4, 5] = 7  # the odd voxel a 2 x 2 x 2 reduction makes 255 is kept
+    np.testing.assert_array_equal(training_labels(fine, 1), fine)
+    fit = coarse_fit_labels(training_labels(fine, 1), config.num_classes, 1)
+    np.testing.assert_array_equal(fit, np.where(fine == 255, 0, fine))
+    torch.manual_seed(0)
+    result = evaluate(PointOcc(config), [Frame("blocks", toy_sweep(2000, 3), occupancy=fine)])
+    assert result["training_grid"] == {k: result[k] for k in ("miou", "geometry_iou", "iou")}
 
 
 def test_evaluate_leaves_the_coarse_fit_out_unless_asked():

@@ -26,6 +26,7 @@ from pointocc.losses import (
     segmentation_loss,
     segmentation_loss_terms,
     sem_scal_loss,
+    training_target,
     voxel_majority_labels,
 )
 
@@ -143,6 +144,23 @@ def test_reduce_rejects_bad_input():
         reduce_labels_2x2x2(torch.full((2, 2, 2), 256))
     with pytest.raises(LabelError, match="integer"):
         reduce_labels_2x2x2(torch.zeros(2, 2, 2))
+
+
+def test_the_training_target_is_the_reduction_at_ratio_2_and_the_labels_at_ratio_1():
+    g = torch.Generator().manual_seed(2)
+    values = torch.tensor([0, 0, 0, 4, 11, 255])
+    labels = values[torch.randint(0, len(values), (2, 6, 4, 2), generator=g)].to(torch.uint8)
+    assert torch.equal(training_target(labels, 2), reduce_labels_2x2x2(labels))
+    same = training_target(labels, 1)
+    assert same.dtype == torch.int64 and torch.equal(same, labels.long())
+    odd = torch.zeros(3, 5, 7, dtype=torch.long)  # odd sizes need no reduction at ratio 1
+    assert torch.equal(training_target(odd, 1), odd)
+    with pytest.raises(LabelError, match="coarsened by 1 or 2, not 3"):
+        training_target(labels, 3)
+    with pytest.raises(LabelError, match="0..255"):
+        training_target(torch.full((2, 2, 2), -1), 1)
+    with pytest.raises(LabelError, match="integer"):
+        training_target(torch.zeros(2, 2, 2), 1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -117,7 +117,7 @@ def test_nano_forward_runs_every_module_with_the_expected_shapes(name):
         else:
             out = model.occupancy_logits(tpv)
             assert out.shape == (17, *config.occ_coarse_size)
-            assert occupancy_labels(out).shape == config.occ_size
+            assert occupancy_labels(out, config.occ_coarse_ratio).shape == config.occ_size
     assert torch.isfinite(out).all()
 
 
@@ -243,7 +243,7 @@ def test_full_occupancy_model_on_a_real_10_sweep_cloud():
         planes = model.project(*projector_inputs(prepared))
         shapes, tpv = stage_shapes_by_hooks(model, planes)
         logits = model.occupancy_logits(tpv)
-        labels = occupancy_labels(logits)
+        labels = occupancy_labels(logits, config.occ_coarse_ratio)
     for p in PLANES:
         assert [s[1][0] for s in shapes[p][1:5]] == PAPER_STAGES[p]
     assert logits.shape == (17, 256, 256, 20)

@@ -1,4 +1,4 @@
-"""The training stack fits one frame (slow: about 9 minutes per case on a 2-core CPU). Runs
+"""The training stack fits one frame (slow: 10-16 minutes per case on a 2-core CPU). Runs
 benchmarks/overfit.py with its defaults (500 iterations, lr 2e-3, 20 warm-up iterations, no
 augmentation) and checks the mIoU on the fitted frame itself (occupancy: on the training
 grid)."""
@@ -32,9 +32,10 @@ def test_nano_seg_overfits_a_real_frame():
 
 @pytest.mark.slow
 def test_nano_occ_overfits_a_synthetic_scene():
-    """Measured on the training grid (the head's coarse grid, what the loss fits). The full
-    grid's score is printed beside it; the coarsening caps it near the perfect-fit reference."""
+    """Measured on the training grid (what the loss fits), which for nano-occ's head is the
+    full grid itself: the two scores are the same and a perfect fit scores 100%."""
     doc = overfit("--config", "nano-occ", "--data", "synthetic:1")
     assert doc["measured_on"] == "training grid"
     assert doc["final_miou"] >= 80.0, doc["curve"]
-    assert 40.0 <= doc["coarse_fit_miou"] <= 60.0  # 52.6% for this scene
+    assert all(c["full_grid_miou"] == c["miou"] for c in doc["curve"]), doc["curve"]
+    assert doc["coarse_fit_miou"] == 100.0

@@ -14,7 +14,7 @@ from pointocc_runtime.model_dir import FORMAT_VERSION, ModelDirError, read_model
 from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.preprocess import PointsError, occupancy_queries
 from pointocc_runtime.synthetic import toy_sweep
-from pointocc_runtime.upsample import occupancy_argmax, upsample_slabs
+from pointocc_runtime.upsample import grid_labels, occupancy_argmax, upsample_slabs
 
 
 def test_segment_returns_one_label_1_to_16_per_point(exported):
@@ -28,13 +28,33 @@ def test_segment_returns_one_label_1_to_16_per_point(exported):
     assert set(pipe.timings) == {"preprocess", "projector", "backbone", "head"}
 
 
-def test_occupancy_returns_the_full_grid_and_optionally_the_coarse_logits(exported):
-    path, model = exported("nano-occ")
+@pytest.mark.parametrize("name", ["nano-occ", "nano-occ@r2"])
+def test_occupancy_returns_the_full_grid_and_optionally_the_coarse_logits(exported, name):
+    """nano-occ's head answers the full grid (its labels are the argmax); at ratio 2 the head's
+    grid is half the size and is upsampled."""
+    path, model = exported(name)
+    ratio = model.config.occ_coarse_ratio
+    assert ratio == (2 if name.endswith("@r2") else 1)
     pipe = Pipeline.from_dir(path)
     labels, coarse = pipe.occupancy(toy_sweep(3000, seed=1), return_coarse=True)
     assert labels.dtype == np.uint8 and labels.shape == model.config.occ_size
-    assert coarse.shape == (17, *model.config.occ_coarse_size)
+    assert coarse.shape == (17, *(n // ratio for n in model.config.occ_size))
     assert set(pipe.timings) == {"preprocess", "projector", "backbone", "head", "upsample"}
+    if ratio == 1:
+        np.testing.assert_array_equal(labels, coarse.argmax(0))
+    else:
+        np.testing.assert_array_equal(labels, occupancy_argmax(coarse))
+
+
+def test_grid_labels_are_the_argmax_at_ratio_1_and_refuse_other_ratios():
+    coarse = np.random.default_rng(4).standard_normal((17, 6, 5, 4)).astype(np.float32)
+    coarse[:, 0, 0, 0] = 1.0  # a tie everywhere: the first class, like torch's argmax
+    got = grid_labels(coarse, 1)
+    assert got.dtype == np.uint8 and got.shape == (6, 5, 4) and got[0, 0, 0] == 0
+    np.testing.assert_array_equal(got, torch.from_numpy(coarse).argmax(0).numpy())
+    np.testing.assert_array_equal(grid_labels(coarse, 2), occupancy_argmax(coarse))
+    with pytest.raises(ValueError, match="coarsened by 1 or 2, not 4"):
+        grid_labels(coarse, 4)
 
 
 @pytest.mark.parametrize("slab", [1, 5, 8, 100])
@@ -78,7 +98,7 @@ def test_upsampling_argmax_copies_uniform_blocks_and_interpolates_mixed_ones():
     assert set(np.unique(labels)) == set(np.unique(region + 1))
 
 
-@pytest.mark.parametrize("name", ["nano-seg", "nano-occ"])
+@pytest.mark.parametrize("name", ["nano-seg", "nano-occ", "nano-occ@r2"])
 def test_parity_on_a_generated_sweep(exported, name):
     path, model = exported(name)
     doc = parity(model, path, toy_sweep(6000, seed=7), repeats=3)

@@ -280,8 +280,11 @@ def trilinear_slabs(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Iterator[
         yield ratio * a, fine[:, start : start + ratio * (b - a)]
 
 
-def occupancy_labels(coarse: Tensor, ratio: int = 2, slab: int = 16) -> Tensor:
-    """Coarse logits (K, X, Y, Z) -> uint8 labels (ratio X, ratio Y, ratio Z), streamed."""
+def occupancy_labels(coarse: Tensor, ratio: int, slab: int = 16) -> Tensor:
+    """Coarse logits (K, X, Y, Z) -> uint8 labels (ratio X, ratio Y, ratio Z), streamed; at
+    ratio 1 (a head that answers the full grid) the argmax itself."""
+    if ratio == 1:
+        return coarse.argmax(0).to(torch.uint8).cpu()
     k, nx, ny, nz = coarse.shape
     out = torch.empty(ratio * nx, ratio * ny, ratio * nz, dtype=torch.uint8)
     for x0, fine in trilinear_slabs(coarse, ratio, slab):
