@@ -67,11 +67,7 @@ def reduce_labels_2x2x2(labels: Tensor) -> Tensor:
     Returns:
         int64 (X/2, Y/2, Z/2) or (B, X/2, Y/2, Z/2) coarse labels.
     """
-    if labels.dim() not in (3, 4) or labels.is_floating_point():
-        raise LabelError(
-            f"reduce_labels_2x2x2 expects integer labels (X, Y, Z) or (B, X, Y, Z), got "
-            f"{tuple(labels.shape)} {labels.dtype}"
-        )
+    _check_occupancy_labels(labels, "reduce_labels_2x2x2")
     unbatched = labels.dim() == 3
     x = labels.unsqueeze(0) if unbatched else labels
     b, sx, sy, sz = x.shape
@@ -79,10 +75,6 @@ def reduce_labels_2x2x2(labels: Tensor) -> Tensor:
         raise LabelError(
             f"reduce_labels_2x2x2 needs even grid sizes, got {(sx, sy, sz)}; crop or pad the "
             "labels to even sizes first"
-        )
-    if x.numel() and (int(x.min()) < 0 or int(x.max()) > 255):
-        raise LabelError(
-            f"occupancy labels must lie in 0..255, found {int(x.min())}..{int(x.max())}"
         )
     x = x.to(torch.int16)  # 0..255, and scores up to 8 * 256 (`_block_mode`)
     cx, cy, cz = sx // 2, sy // 2, sz // 2
@@ -108,16 +100,21 @@ def training_target(labels: Tensor, ratio: int) -> Tensor:
         return reduce_labels_2x2x2(labels)
     if ratio != 1:
         raise LabelError(f"occupancy labels can be coarsened by 1 or 2, not {ratio}")
+    _check_occupancy_labels(labels, "training_target")
+    return labels.long()
+
+
+def _check_occupancy_labels(labels: Tensor, where: str) -> None:
+    """Integer (X, Y, Z) or (B, X, Y, Z) labels in 0..255, or a LabelError naming `where`."""
     if labels.dim() not in (3, 4) or labels.is_floating_point():
         raise LabelError(
-            f"occupancy labels must be integer (X, Y, Z) or (B, X, Y, Z), got "
+            f"{where} expects integer labels (X, Y, Z) or (B, X, Y, Z), got "
             f"{tuple(labels.shape)} {labels.dtype}"
         )
     if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > 255):
         raise LabelError(
             f"occupancy labels must lie in 0..255, found {int(labels.min())}..{int(labels.max())}"
         )
-    return labels.long()
 
 
 def _block_mode(blocks: Tensor) -> Tensor:
