@@ -649,6 +649,12 @@ def build_parser() -> argparse.ArgumentParser:
         "original's recipe, which trains occupancy unaugmented)",
     )  # fmt: skip
     p.add_argument(
+        "--occ-mix", type=float, default=0.0, metavar="P",
+        help="occupancy: with chance P a frame takes a random azimuth sector (45-180 degrees) of "
+        "another training scene, points and ground truth (PolarMix's scene swap; not in the "
+        "original's recipe; default 0)",
+    )  # fmt: skip
+    p.add_argument(
         "--amp", choices=["auto", "on", "off"], default="auto",
         help="bf16 autocast: auto = on CUDA only; on = also on CPU (AVX-512/AMX)",
     )  # fmt: skip

@@ -38,7 +38,12 @@ from torch import Tensor, nn
 from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
 
-from .data.augment import augment_occupancy, augment_points, check_occupancy_symmetric
+from .data.augment import (
+    augment_occupancy,
+    augment_points,
+    check_occupancy_symmetric,
+    mix_sectors,
+)
 from .data.sources import Frame
 from .evaluate import eval_document, evaluate
 from .losses import (
@@ -81,6 +86,7 @@ class TrainSettings:
     amp: bool | None = None  # None: bf16 autocast on CUDA, off on CPU
     augment: bool = True  # segmentation only
     occ_augment: bool = False  # occupancy grid symmetries (not the original's recipe)
+    occ_mix: float = 0.0  # occupancy: chance of a sector swap with another scene (not either)
     log_every: int = 10
     checkpoint_every: int = 0  # iterations; 0: at the end of each epoch only
 
@@ -183,6 +189,13 @@ class Trainer:
             if config.task != "occ":
                 raise ValueError(f"--occ-augment needs an occupancy config, not {config.name}")
             check_occupancy_symmetric(config.occ_size, config.occ_range)
+        if settings.occ_mix:
+            if config.task != "occ":
+                raise ValueError(f"--occ-mix needs an occupancy config, not {config.name}")
+            if not 0.0 <= settings.occ_mix <= 1.0:
+                raise ValueError(f"--occ-mix is a probability in [0, 1], got {settings.occ_mix}")
+            if len(train_source) < 2:
+                raise ValueError("--occ-mix swaps sectors between scenes and needs at least 2")
         self.out = Path(out_dir)
         self.rank, self.world = _dist_setup()
         self._log = log if self.rank == 0 else (lambda s: None)
@@ -270,7 +283,7 @@ class Trainer:
         for j, index in enumerate(indices):
             rng = np.random.default_rng([self.s.seed, epoch, index])
             inputs, queries, targets = frame_tensors(
-                self.source[index], self.config, rng, self.s.augment, self.device,
+                self.frame(index, rng), self.config, rng, self.s.augment, self.device,
                 self.s.occ_augment,
             )  # fmt: skip
             sync = j == len(indices) - 1 or self.world == 1
@@ -285,6 +298,20 @@ class Trainer:
         self.optimizer.step()
         self.step += 1
         return {"loss": sum(totals.values()), **totals, "lr": lr, "grad_norm": float(norm)}
+
+    def frame(self, index: int, rng: np.random.Generator) -> Frame:
+        """Training frame `index`; with occ_mix, by that chance a sector of another frame in
+        its place (`mix_sectors`), drawn from the frame's own rng (so a resumed run repeats it)."""
+        frame = self.source[index]
+        if not self.s.occ_mix or rng.random() >= self.s.occ_mix:
+            return frame
+        other = int(rng.integers(len(self.source) - 1))
+        partner = self.source[other + (other >= index)]  # any frame but this one
+        points, occupancy = mix_sectors(
+            frame.points, frame.occupancy, partner.points, partner.occupancy, rng,
+            self.config.occ_range,
+        )  # fmt: skip
+        return Frame(f"{frame.name}+{partner.name}", points, None, occupancy)
 
     def fit(self, stop_after: int | None = None) -> list[dict[str, Any]]:
         """Train to the end (or stop after `stop_after` iterations, checkpointing first)."""
@@ -392,7 +419,7 @@ def main_train(args, log=print) -> int:
         iters=args.iters, epochs=args.epochs, batch=args.batch, lr=args.lr,
         warmup_iters=args.warmup, seed=args.seed, log_every=args.log_every,
         checkpoint_every=args.checkpoint_every, augment=not args.no_augment,
-        occ_augment=args.occ_augment,
+        occ_augment=args.occ_augment, occ_mix=args.occ_mix,
         amp={"auto": None, "on": True, "off": False}[args.amp],
     )  # fmt: skip
     train_source = open_source(args.data, config, "train")

@@ -286,15 +286,18 @@ def prepare_points(
         PreparedPoints with N rows, in the order of the input.
     """
     pts = check_points(points, bounds)  # (N, 5) float32
-    polar = cylindrical(pts[:, :3]).astype(np.float64)  # (N, 3) float32 values, raw (unclipped)
+    polar = cylindrical(pts[:, :3])  # (N, 3) float32, raw (unclipped)
     units = to_cell_units(polar, config)  # (N, 3) float64
     cell = np.floor(units).astype(np.int64)  # (N, 3)
     lo = np.asarray(config.range_min, np.float64)
-    centre = (cell + 0.5) * np.asarray(config.cell_size, np.float64) + lo  # (N, 3)
-    features = np.concatenate(
-        [polar - centre, polar, pts[:, :2].astype(np.float64), pts[:, 3:5].astype(np.float64)],
-        axis=1,
-    ).astype(np.float32)  # (N, 10)
+    centre = (cell + 0.5) * np.asarray(config.cell_size, np.float64) + lo  # (N, 3) float64
+    # written in place: the offsets are taken in float64 and rounded once to float32, and the
+    # other columns are float32 values already
+    features = np.empty((pts.shape[0], 10), np.float32)  # (N, 10)
+    np.subtract(polar, centre, out=features[:, 0:3], casting="same_kind")
+    features[:, 3:6] = polar
+    features[:, 6:8] = pts[:, :2]
+    features[:, 8:10] = pts[:, 3:5]
     slots = per_plane(lambda p: plane_slots(cell, p, config), workers)
     return PreparedPoints(features, cell, units.astype(np.float32), slots)
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from pointocc.cli import main
-from pointocc.data.augment import augment_occupancy, augment_points
+from pointocc.data.augment import augment_occupancy, augment_points, in_sector, swap_sector
 from pointocc.data.sources import FolderSource, SourceError, open_source
 from pointocc.model import load_checkpoint
 from pointocc.train import Trainer, TrainSettings, learning_rate
@@ -96,6 +96,66 @@ def test_occupancy_augmentation_is_refused_where_it_does_not_apply(tmp_path):
         Trainer(shifted, [], tmp_path, settings, log=lambda s: None)
 
 
+def test_a_swapped_sector_holds_the_other_scenes_points_and_columns():
+    """Inside the sector every point and label column is scene B's, outside scene A's; points
+    still sit on occupied voxels of the mixed grid; an empty sector leaves A unchanged."""
+    config = get_config("nano-occ")
+    a, b = open_source("synthetic:2", config)
+    start, width = 2.5, 2.0  # wraps past +pi
+    points, occ = swap_sector(a.points, a.occupancy, b.points, b.occupancy, start, width,
+                              config.occ_range)  # fmt: skip
+    from_a = a.points[~in_sector(a.points[:, :2], start, width)]
+    from_b = b.points[in_sector(b.points[:, :2], start, width)]
+    assert len(from_a) and len(from_b)
+    np.testing.assert_array_equal(points, np.concatenate([from_a, from_b]))
+    lo, hi = np.array(config.occ_range[:3]), np.array(config.occ_range[3:])
+    step = (hi - lo) / np.array(config.occ_size)
+    ix, iy = np.meshgrid(*(np.arange(n) for n in config.occ_size[:2]), indexing="ij")
+    centres = np.stack([lo[0] + (ix + 0.5) * step[0], lo[1] + (iy + 0.5) * step[1]], -1)
+    swapped = in_sector(centres.reshape(-1, 2), start, width).reshape(ix.shape)
+    assert 0.2 < swapped.mean() < 0.45  # about width / 2 pi of the columns
+    np.testing.assert_array_equal(occ[swapped], b.occupancy[swapped])
+    np.testing.assert_array_equal(occ[~swapped], a.occupancy[~swapped])
+    inside = np.all((points[:, :3] > lo) & (points[:, :3] < hi), axis=1)
+    on = occ[tuple(_voxel_of(points[inside], config).T)]
+    assert (on != 0).mean() > 0.9  # the points and the mixed ground truth still agree
+    same, same_occ = swap_sector(a.points, a.occupancy, b.points, b.occupancy, 1.0, 0.0,
+                                 config.occ_range)  # fmt: skip
+    np.testing.assert_array_equal(same, a.points)
+    np.testing.assert_array_equal(same_occ, a.occupancy)
+
+
+def test_sector_mixing_is_drawn_per_frame_and_repeats_exactly(tmp_path):
+    """occ_mix 1 gives every frame another scene's sector, from the frame's own rng: two runs
+    reach the same weights, and they differ from an unmixed run; bad settings are refused."""
+    config = get_config("nano-occ")
+    source = open_source("synthetic:2", config)
+    quiet = dict(log=lambda s: None)
+    mixed = TrainSettings(iters=1, warmup_iters=0, occ_mix=1.0, log_every=100)
+    trainer = Trainer(config, source, tmp_path / "probe", mixed, **quiet)
+    frame = trainer.frame(0, np.random.default_rng(0))
+    assert frame.name == "synthetic-0+synthetic-1" and frame.point_labels is None
+    assert not np.array_equal(frame.occupancy, source[0].occupancy)
+    runs = {}
+    for name, settings in (
+        ("a", mixed),
+        ("b", mixed),
+        ("plain", dataclasses.replace(mixed, occ_mix=0.0)),
+    ):
+        Trainer(config, source, tmp_path / name, settings, **quiet).fit()
+        runs[name] = _state(tmp_path / name / "last.pt")
+    for key in runs["a"]:
+        torch.testing.assert_close(runs["a"][key], runs["b"][key], rtol=0, atol=0)
+    assert any(not torch.equal(runs["a"][k], runs["plain"][k]) for k in runs["a"])
+    seg = get_config("nano-seg")
+    with pytest.raises(ValueError, match="needs an occupancy config"):
+        Trainer(seg, open_source("synthetic:2", seg), tmp_path, mixed, **quiet)
+    with pytest.raises(ValueError, match=r"probability in \[0, 1\], got 1.5"):
+        Trainer(config, source, tmp_path, dataclasses.replace(mixed, occ_mix=1.5), **quiet)
+    with pytest.raises(ValueError, match="at least 2"):
+        Trainer(config, open_source("synthetic:1", config), tmp_path, mixed, **quiet)
+
+
 def _state(path):
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
@@ -174,9 +234,12 @@ def test_training_overfits_one_scene(tmp_path):
 def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["train", "--config", "nano-occ", "--data", "synthetic:2", "--val", "synthetic:1",
-               "--out", str(out), "--iters", "2", "--warmup", "1"])  # fmt: skip
+               "--out", str(out), "--iters", "2", "--warmup", "1",
+               "--occ-mix", "0.5"])  # fmt: skip
     assert rc == 0
     assert {"last.pt", "train_log.jsonl", "eval_log.jsonl"} <= {p.name for p in out.iterdir()}
+    settings = json.loads(torch.load(out / "last.pt", weights_only=True)["settings"])
+    assert settings["occ_mix"] == 0.5 and settings["occ_augment"] is False
     model = load_checkpoint(str(out / "last.pt"))
     assert model.config == get_config("nano-occ")
     capsys.readouterr()

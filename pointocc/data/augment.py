@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 SCALE_RANGE = (0.95, 1.05)
+SECTOR_WIDTH = (np.pi / 4, np.pi)  # radians, the swapped sector's width is drawn uniformly
 TRANSLATION_STD = 0.1
 
 
@@ -64,3 +65,51 @@ def augment_occupancy(
         out[:, [0, 1]] = out[:, [1, 0]]
         occ = occ.transpose(1, 0, 2)
     return out, np.ascontiguousarray(occ)
+
+
+def in_sector(xy: np.ndarray, start: float, width: float) -> np.ndarray:
+    """bool [N]: the azimuth of xy [N, 2] lies in [start, start + width) (mod 2 pi)."""
+    phi = np.arctan2(xy[:, 1], xy[:, 0])
+    return np.mod(phi - start, 2 * np.pi) < width
+
+
+def swap_sector(
+    points: np.ndarray,
+    occupancy: np.ndarray,
+    other_points: np.ndarray,
+    other_occupancy: np.ndarray,
+    start: float,
+    width: float,
+    occ_range,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scene A (points [N, C], labels [X, Y, Z]) with the sector [start, start + width) of
+    scene B in its place: A's points outside it, then B's inside; each label column from the
+    scene whose sector holds the column's centre. Returns new arrays (points [N', C])."""
+    if other_occupancy.shape != occupancy.shape:
+        raise ValueError(
+            f"both scenes' grids must have one shape, got {occupancy.shape} and "
+            f"{other_occupancy.shape}"
+        )
+    keep = ~in_sector(points[:, :2], start, width)
+    take = in_sector(other_points[:, :2], start, width)
+    out = np.concatenate([points[keep], other_points[take]])
+    (x0, y0, _, x1, y1, _), (nx, ny) = occ_range, occupancy.shape[:2]
+    xc = x0 + (np.arange(nx) + 0.5) * ((x1 - x0) / nx)
+    yc = y0 + (np.arange(ny) + 0.5) * ((y1 - y0) / ny)
+    centres = np.stack(np.meshgrid(xc, yc, indexing="ij"), axis=-1).reshape(-1, 2)
+    column = in_sector(centres, start, width).reshape(nx, ny, 1)
+    return out, np.where(column, other_occupancy, occupancy)
+
+
+def mix_sectors(
+    points: np.ndarray,
+    occupancy: np.ndarray,
+    other_points: np.ndarray,
+    other_occupancy: np.ndarray,
+    rng: np.random.Generator,
+    occ_range,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`swap_sector` with a sector drawn from rng: start U[-pi, pi), width U(SECTOR_WIDTH)."""
+    start = rng.uniform(-np.pi, np.pi)
+    width = rng.uniform(*SECTOR_WIDTH)
+    return swap_sector(points, occupancy, other_points, other_occupancy, start, width, occ_range)
