@@ -88,25 +88,29 @@ def occupancy_argmax(coarse: np.ndarray, chunk: int = 8192) -> np.ndarray:
     uniform = np.ones(corner.shape, bool)
     for d in np.ndindex(2, 2, 2):
         uniform &= padded[tuple(slice(o, o + n + 1) for o, n in zip(d, size))] == corner
-    blocks = np.empty((*corner.shape, 8), np.uint8)  # each block's 8 fine voxels, (tx, ty, tz)
-    blocks[...] = corner[..., None]
-    flat_blocks = blocks.reshape(-1, 8)
+    # the fine grid with the half blocks' outer voxels, (2X + 2, 2Y + 2, 2Z + 2): fine voxel
+    # 2s + t of each axis (t = 0, 1) belongs to block s; every block first takes its corner's
+    # class (z repeated first, so the broadcast's inner rows are 2Z + 2 long)
+    nx, ny, nz = size
+    fy, fz = 2 * ny + 2, 2 * nz + 2
+    full = np.empty((2 * nx + 2, fy, fz), np.uint8)
+    full.reshape(nx + 1, 2, ny + 1, 2, fz)[...] = np.repeat(corner, 2, axis=2)[:, None, :, None]
     mixed = np.flatnonzero(~uniform)
-    block_index = np.unravel_index(mixed, corner.shape)
-    strides = (size[1] * size[2], size[2], 1)
+    sx, sy, sz = np.unravel_index(mixed, corner.shape)
+    first = 2 * sx * (fy * fz) + 2 * sy * fz + 2 * sz  # flat index of each mixed block's t = 0
+    t = np.array(list(np.ndindex(2, 2, 2)))  # (8, 3) fine voxels in BLOCK_WEIGHTS' row order
+    within = t[:, 0] * (fy * fz) + t[:, 1] * fz + t[:, 2]  # (8,)
+    strides = (ny * nz, nz, 1)
     offsets = [_corner_offsets(n, st) for n, st in zip(size, strides)]  # per axis (2, n + 1)
     rows = cl.reshape(-1, k)  # (X*Y*Z, K)
+    flat = full.reshape(-1)
     for a in range(0, len(mixed), chunk):
-        s = [i[a : a + chunk] for i in block_index]
-        taps = [o[:, si] for o, si in zip(offsets, s)]  # per axis (2, n)
+        taps = [o[:, si[a : a + chunk]] for o, si in zip(offsets, (sx, sy, sz))]  # (2, n) each
         corners = taps[0][:, None, None] + taps[1][None, :, None] + taps[2][None, None, :]
         logits = rows.take(corners.reshape(-1), axis=0).reshape(8, -1)  # (8 corners, n * K)
         fine = (BLOCK_WEIGHTS @ logits).reshape(8, -1, k)  # (8 fine voxels, n, K)
-        flat_blocks[mixed[a : a + chunk]] = fine.argmax(2).T
-    nx, ny, nz = size
-    full = blocks.reshape(nx + 1, ny + 1, nz + 1, 2, 2, 2).transpose(0, 3, 1, 4, 2, 5)
+        flat[first[a : a + chunk][None, :] + within[:, None]] = fine.argmax(2)
     # fine index f = 2s + t - 1 along each axis: drop the half blocks' outer voxels
-    full = full.reshape(2 * nx + 2, 2 * ny + 2, 2 * nz + 2)
     return np.ascontiguousarray(full[1:-1, 1:-1, 1:-1])
 
 
