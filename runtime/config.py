@@ -357,15 +357,17 @@ PRESETS: dict[str, PointOccConfig] = {
     # Tiny variants for CI and CPU training. They keep every code path of the paper configs:
     # a dropped group remainder (seg: phi 44 / 8 -> 5, drops 4 cells),
     # window padding (no size is a multiple of 7) and shift masks (sizes above the window), FPN.
-    # nano-occ's partition is about as fine per voxel of its 128 x 128 x 16 grid as occ's is per
-    # voxel of OpenOccupancy's: 2.0 rho cells, 0.41 phi cells (at 30 m) and 1.0 z cell per voxel
-    # edge (occ: 1.9, 0.38, 0.8). The earlier 64 x 48 x 8 had occ-s's proportions (1.0, 0.2,
-    # 0.5) and learnt less at about the same cost (docs/performance.md, "Training runs").
+    # nano-occ's partition is as fine per voxel of its 128 x 128 x 16 grid as occ's is per voxel
+    # of OpenOccupancy's in rho and z, and twice as fine in phi: 2.0 rho cells, 0.82 phi cells
+    # (at 30 m) and 1.0 z cell per voxel edge (occ: 1.9, 0.38, 0.8). Its phi was 96 cells (0.41
+    # per voxel, occ's proportion) until 192 measured +3.5 points of mIoU at 10 epochs of
+    # synthetic:64 for 15% more time a frame; the earlier 64 x 48 x 8 had occ-s's proportions
+    # and learnt less (docs/performance.md, "Training runs").
     # Its head answers the full grid (occ_coarse_ratio 1): its voxels (0.8 x 0.8 x 0.5 m) are
     # already coarser than occ's coarse grid (0.4 m), and coarsened once more a perfect fit of
     # the training grid scores only 70% geometry IoU on synthetic scenes (a one-voxel road
     # becomes two). occ's x2 upsampling is tested on its own and on a nano-occ at ratio 2.
-    "nano-occ": _nano("nano-occ", "occ", (128, 96, 16), groups=4).replace(occ_coarse_ratio=1),
+    "nano-occ": _nano("nano-occ", "occ", (128, 192, 16), groups=4).replace(occ_coarse_ratio=1),
     "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8),
     # nano-seg with SemanticKITTI's class set (train with semantickitti:PATH).
     "nano-seg-kitti": _nano("nano-seg-kitti", "seg", (64, 44, 16), groups=8).replace(

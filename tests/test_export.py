@@ -43,9 +43,9 @@ ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64
 
 #: Static shapes at the graph boundaries, worked out by hand from the nano presets (C = 32,
 #: hidden 64, 17 classes, 3 x 3 taps per plane): nano-seg's partition is 64 x 44 x 16, so its
-#: neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is 128 x 96 x 16 (rows 64 * 48, 48 * 8,
+#: neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is 128 x 192 x 16 (rows 64 * 96, 96 * 8,
 #: 8 * 64) and its head answers the full grid, of height 16, so its grid table is
-#: (96 + 128, 16 * 64).
+#: (192 + 128, 16 * 64).
 BOUNDARIES = {
     "nano-seg": {
         "projector.hw": [1, 32, 64, 44], "projector.wd": [1, 32, 44, 16],
@@ -57,15 +57,15 @@ BOUNDARIES = {
         "planes.dh": [1, 32, 16, 64],
     },
     "nano-occ": {
-        "projector.hw": [1, 32, 128, 96], "projector.wd": [1, 32, 96, 16],
+        "projector.hw": [1, 32, 128, 192], "projector.wd": [1, 32, 192, 16],
         "projector.dh": [1, 32, 16, 128], "projector.hw_rows": ["M_hw", 4],
-        "backbone.tpv_hw": [3072, 64], "backbone.tpv_wd": [384, 64], "backbone.tpv_dh": [512, 64],
-        "backbone.grid_table": [224, 1024], "head.logits": ["Q", 17],
+        "backbone.tpv_hw": [6144, 64], "backbone.tpv_wd": [768, 64], "backbone.tpv_dh": [512, 64],
+        "backbone.grid_table": [320, 1024], "head.logits": ["Q", 17],
         "grid_head.hw_table": ["R_hw", 64], "grid_head.side_table": ["R", 1024],
         "grid_head.side_matrix": ["G", "R"],
         "grid_head.logits": ["G", 16, 17],
         "point_features.point_features": ["n", 32], "planes.wd_grouped": ["M_wd", 128],
-        "planes.hw": [1, 32, 128, 96],
+        "planes.hw": [1, 32, 128, 192],
     },
 }  # fmt: skip
 
