@@ -360,9 +360,9 @@ PRESETS: dict[str, PointOccConfig] = {
     # nano-occ's partition is as fine per voxel of its 128 x 128 x 16 grid as occ's is per voxel
     # of OpenOccupancy's in rho and z, and twice as fine in phi: 2.0 rho cells, 0.82 phi cells
     # (at 30 m) and 1.0 z cell per voxel edge (occ: 1.9, 0.38, 0.8). Its phi was 96 cells (0.41
-    # per voxel, occ's proportion) until 192 measured +3.5 points of mIoU at 10 epochs of
-    # synthetic:64 for 15% more time a frame; the earlier 64 x 48 x 8 had occ-s's proportions
-    # and learnt less (docs/performance.md, "Training runs").
+    # per voxel, occ's proportion) until 192 measured +3.7 points of held-out mIoU at 10 epochs
+    # of synthetic:64 and +2.6 at 30, for about 15% more time a frame; the earlier 64 x 48 x 8
+    # had occ-s's proportions and learnt less (docs/performance.md, "Training runs").
     # Its head answers the full grid (occ_coarse_ratio 1): its voxels (0.8 x 0.8 x 0.5 m) are
     # already coarser than occ's coarse grid (0.4 m), and coarsened once more a perfect fit of
     # the training grid scores only 70% geometry IoU on synthetic scenes (a one-voxel road
