@@ -7,11 +7,16 @@ loader never applies it; occupancy training here is not augmented by default eit
 8 symmetries of the square occupancy grid (a flip of x and/or y, then a swap of x and y), applied
 to the points and the ground-truth grid together. Each maps voxels onto voxels exactly, so the
 labels need no resampling; it needs a grid centred on the sensor in x and y (and square for the
-swap), which OpenOccupancy's and the presets' grids are."""
+swap), which OpenOccupancy's and the presets' grids are.
+
+`mix_sectors` (opt-in, `pointocc train --occ-mix P`, not the original's either) puts a random
+azimuth sector of another scene, points and ground-truth columns, in a scene's place."""
 
 from __future__ import annotations
 
 import numpy as np
+
+from .grid import grid_axes
 
 SCALE_RANGE = (0.95, 1.05)
 SECTOR_WIDTH = (np.pi / 4, np.pi)  # radians, the swapped sector's width is drawn uniformly
@@ -93,11 +98,9 @@ def swap_sector(
     keep = ~in_sector(points[:, :2], start, width)
     take = in_sector(other_points[:, :2], start, width)
     out = np.concatenate([points[keep], other_points[take]])
-    (x0, y0, _, x1, y1, _), (nx, ny) = occ_range, occupancy.shape[:2]
-    xc = x0 + (np.arange(nx) + 0.5) * ((x1 - x0) / nx)
-    yc = y0 + (np.arange(ny) + 0.5) * ((y1 - y0) / ny)
+    xc, yc, _ = grid_axes(occupancy.shape, occ_range)
     centres = np.stack(np.meshgrid(xc, yc, indexing="ij"), axis=-1).reshape(-1, 2)
-    column = in_sector(centres, start, width).reshape(nx, ny, 1)
+    column = in_sector(centres, start, width).reshape(len(xc), len(yc), 1)
     return out, np.where(column, other_occupancy, occupancy)
 
 
