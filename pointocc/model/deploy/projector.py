@@ -28,6 +28,13 @@ from pointocc_runtime.config import PLANES
 from ..projector import STAT_BLOCK, BatchStatNorm, Projector
 
 
+def block_pad(n: int) -> int:
+    """Rows that make n rows whole STAT_BLOCK blocks, (-n) mod STAT_BLOCK, written with a
+    division only: the ONNX Mod a modulo exports to is not taken by OpenVINO's build of
+    onnxruntime (onnxruntime-openvino 1.24), which would leave the projector graph unplaced."""
+    return (n + STAT_BLOCK - 1) // STAT_BLOCK * STAT_BLOCK - n
+
+
 def padded_sum(x: Tensor, mask: Tensor) -> Tensor:
     """Column sums of the real rows of x (N + pad, C), N + pad a multiple of STAT_BLOCK, with
     mask (blocks, 1, STAT_BLOCK) 1 on real rows and 0 on the padding: the two-level sums of
@@ -68,7 +75,7 @@ class DeployPointMLP(nn.Module):
         """(N, F) -> (N + pad, C), N >= 2; rows from N on are the padding (row 0's copies),
         which the pooling never reads."""
         n = features.shape[0]
-        pad = (STAT_BLOCK - n % STAT_BLOCK) % STAT_BLOCK
+        pad = block_pad(n)
         x = torch.cat([features, features[:1].expand(pad, features.shape[1])])  # (N + pad, F)
         mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
         for layer, norm in self.steps:

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from pointocc_runtime.config import PLANES
 
 from ..projector import STAT_BLOCK, BatchStatNorm, Projector
-from .projector import padded_sum
+from .projector import block_pad, padded_sum
 
 
 def norm_widths(mlp: nn.Sequential) -> tuple[int, ...]:
@@ -45,7 +45,7 @@ def chunk_moments(x: Tensor, n: int) -> tuple[Tensor, Tensor]:
 
     The rows are padded to whole STAT_BLOCK blocks with copies of row 0, kept out of the sums
     by a 0/1 mask: the two-level sums of the whole-sweep projector (`padded_sum`)."""
-    pad = (STAT_BLOCK - n % STAT_BLOCK) % STAT_BLOCK
+    pad = block_pad(n)
     x = torch.cat([x, x[:1].expand(pad, x.shape[1])])  # (n + pad, C)
     mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
     mean = padded_sum(x, mask) / n
