@@ -5,9 +5,12 @@
 
 Providers (`--provider`):
     cpu       onnxruntime's own CPU kernels (the default; fp32 exact)
-    openvino  Intel's OpenVINO provider, the `onnxruntime-ep-openvino` plugin
-              (`pointocc[openvino]`): fp32 (INFERENCE_PRECISION_HINT f32, exact to float32
-              rounding) or bf16 (AMX / AVX-512 BF16 matrix units, approximate)
+    openvino  Intel's OpenVINO provider: fp32 (INFERENCE_PRECISION_HINT f32, exact to float32
+              rounding) or bf16 (AMX / AVX-512 BF16 matrix units, approximate). Reached
+              through the `onnxruntime-ep-openvino` plugin (`pointocc[openvino]`), which
+              offers Intel CPUs only, or through OpenVINO's own build of onnxruntime
+              (`onnxruntime-openvino`, in place of `onnxruntime`), which runs on any x86-64
+              CPU (`openvino_backend`)
     cuda      onnxruntime-gpu's CUDA provider: fp32
     tensorrt  onnxruntime-gpu's TensorRT provider: fp32 or fp16
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import onnxruntime as ort
@@ -70,13 +74,19 @@ PREFERRED = {
 FORM = {"openvino": "native"}
 #: What to install for each provider.
 INSTALL = {
-    "openvino": "pip install 'pointocc[openvino]' (the onnxruntime-ep-openvino plugin)",
+    "openvino": "pip install 'pointocc[openvino]' (the onnxruntime-ep-openvino plugin, Intel "
+    "CPUs), or onnxruntime-openvino in place of onnxruntime (OpenVINO's build, any x86-64 CPU)",
     "cuda": "install onnxruntime-gpu (a CUDA build of onnxruntime) in place of onnxruntime",
     "tensorrt": "install onnxruntime-gpu in place of onnxruntime, and TensorRT",
 }
 #: The plugin's registration name in onnxruntime.
 OPENVINO_PLUGIN = "pointocc-openvino"
-_openvino_devices: list | None = None
+#: `_openvino()`'s answer when OpenVINO is compiled into this onnxruntime (onnxruntime-openvino).
+BUILT_IN = "built-in"
+_openvino_devices: list | str | None = None
+#: CPU flags (Linux's /proc/cpuinfo names) of the units OpenVINO's bf16 runs on. Without one,
+#: OpenVINO takes INFERENCE_PRECISION_HINT bf16 and runs fp32 without saying so.
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
 class ProviderError(RuntimeError):
@@ -176,14 +186,21 @@ def resolve_placement(
     return out
 
 
-def _openvino() -> list:
-    """The OpenVINO plugin's CPU devices, registering the plugin with onnxruntime once."""
+def _openvino() -> list | str:
+    """How this process reaches OpenVINO: the plugin's CPU devices (registering the plugin with
+    onnxruntime once), or `BUILT_IN` where this onnxruntime is OpenVINO's own build. The plugin
+    comes first where it offers a device; the build also serves where it offers none (an AMD
+    CPU)."""
     global _openvino_devices
     if _openvino_devices is not None:
         return _openvino_devices
+    built_in = ORT_NAMES["openvino"] in ort.get_available_providers()
     try:
         import onnxruntime_ep_openvino as plugin
     except ImportError:
+        if built_in:
+            _openvino_devices = BUILT_IN
+            return BUILT_IN
         raise ProviderError(
             f"the openvino provider is not installed: {INSTALL['openvino']}"
         ) from None
@@ -200,17 +217,26 @@ def _openvino() -> list:
         for d in ort.get_ep_devices()
         if d.ep_name == plugin.get_ep_name() and d.ep_metadata.get("ov_device") == "CPU"
     ]
+    if not devices and built_in:
+        devices = BUILT_IN
     if not devices:
         cpus = [d.device.vendor for d in ort.get_ep_devices() if d.ep_name == ORT_NAMES["cpu"]]
         vendor = cpus[0] if cpus else "unknown"
         raise ProviderError(
             f"the openvino plugin is installed but offers no device on this {vendor} CPU: "
             f"onnxruntime-ep-openvino {_plugin_version()} enumerates Intel devices only "
-            "(OpenVINO itself runs on other x86 CPUs; microsoft/onnxruntime#31981); use "
+            "(microsoft/onnxruntime#31981); install onnxruntime-openvino in place of "
+            "onnxruntime (OpenVINO's build, which runs on other x86-64 CPUs), or use "
             "--provider cpu here"
         )
     _openvino_devices = devices
     return devices
+
+
+def openvino_backend() -> str:
+    """ "plugin" or "built-in": which way `--provider openvino` reaches OpenVINO here (raises
+    ProviderError, saying what to install, where neither can)."""
+    return BUILT_IN if _openvino() == BUILT_IN else "plugin"
 
 
 def _plugin_version() -> str:
@@ -220,6 +246,29 @@ def _plugin_version() -> str:
         return version("onnxruntime-ep-openvino")
     except PackageNotFoundError:
         return "(unknown version)"
+
+
+def cpu_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU has bf16 units (`BF16_FLAGS`), or None where it cannot be told (no
+    readable cpuinfo: not Linux)."""
+    try:
+        lines = Path(cpuinfo).read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        if line.startswith("flags"):
+            return any(f in line.partition(":")[2].split() for f in BF16_FLAGS)
+    return None
+
+
+def check_precision(placement: Placement) -> None:
+    """Raise ProviderError where the placement's precision would not really be used here."""
+    if placement.provider == "openvino" and placement.precision == "bf16" and cpu_bf16() is False:
+        raise ProviderError(
+            "bf16 on the openvino provider needs a CPU with AVX-512 BF16 or AMX, and this one "
+            "has neither (OpenVINO would run fp32 without saying so); use --precision fp32 "
+            "here, or an int8 export (pointocc export --precision int8)"
+        )
 
 
 def check_available(provider: str) -> None:
@@ -242,6 +291,7 @@ def session_setup(
     """Configure `options` for a placement; returns the `providers` argument of
     ort.InferenceSession (None where the provider was added to the options)."""
     check_available(placement.provider)
+    check_precision(placement)
     if placement.provider != "cpu":
         options.add_session_config_entry("session.disable_cpu_ep_fallback", "1")
     if placement.provider == "openvino":
@@ -249,7 +299,10 @@ def session_setup(
         cpu: dict[str, Any] = {"INFERENCE_PRECISION_HINT": hint}  # its own default is bf16
         if threads:
             cpu["INFERENCE_NUM_THREADS"] = threads
-        options.add_provider_for_devices(_openvino(), {"load_config": json.dumps({"CPU": cpu})})
+        config = {"load_config": json.dumps({"CPU": cpu})}
+        if _openvino() == BUILT_IN:
+            return [(ORT_NAMES["openvino"], {"device_type": "CPU", **config})]
+        options.add_provider_for_devices(_openvino(), config)
         return None
     if placement.provider == "tensorrt":
         trt = {"trt_fp16_enable": "1" if placement.precision == "fp16" else "0"}
@@ -286,6 +339,10 @@ def versions(placements: dict[str, Placement]) -> dict[str, str]:
     """onnxruntime's version and that of every provider plugin in use."""
     out = {"onnxruntime": ort.__version__}
     if any(p.provider == "openvino" for p in placements.values()):
+        if _openvino() == BUILT_IN:
+            out["onnxruntime-openvino"] = ort.__version__
+            out["openvino_device"] = "CPU"
+            return out
         dev = _openvino()[0]
         out["onnxruntime-ep-openvino"] = dev.ep_metadata.get("version", "?")
         out["openvino_device"] = dev.ep_metadata.get("FULL_DEVICE_NAME", "?")
@@ -301,8 +358,11 @@ __all__ = [
     "Placement",
     "ProviderError",
     "check_available",
+    "check_precision",
     "check_session",
+    "cpu_bf16",
     "graph_forms",
+    "openvino_backend",
     "parse_placement",
     "resolve_placement",
     "session_setup",

@@ -111,12 +111,96 @@ def test_a_missing_gpu_provider_fails_with_what_to_install(exported):
             Pipeline.from_dir(path, provider=spec)
 
 
-def test_a_missing_openvino_plugin_fails_with_what_to_install(exported, monkeypatch):
-    path, _ = exported("nano-seg")
+def _no_plugin(monkeypatch, built_in: bool):
+    """This process as if the OpenVINO plugin were not installed, and onnxruntime were (or not)
+    OpenVINO's own build, whose provider list holds OpenVINOExecutionProvider."""
     monkeypatch.setattr(providers, "_openvino_devices", None)
     monkeypatch.setitem(sys.modules, "onnxruntime_ep_openvino", None)  # import fails
+    names = (
+        ["OpenVINOExecutionProvider", "CPUExecutionProvider"]
+        if built_in
+        else ["CPUExecutionProvider"]
+    )
+    monkeypatch.setattr(providers.ort, "get_available_providers", lambda: names)
+
+
+def test_a_missing_openvino_plugin_fails_with_what_to_install(exported, monkeypatch):
+    path, _ = exported("nano-seg")
+    _no_plugin(monkeypatch, built_in=False)
     with pytest.raises(ProviderError, match=r"not installed: pip install 'pointocc\[openvino\]'"):
         Pipeline.from_dir(path, provider="openvino")
+
+
+def test_openvino_s_own_build_of_onnxruntime_serves_where_the_plugin_is_absent(monkeypatch):
+    """onnxruntime-openvino (OpenVINO compiled into onnxruntime, any x86-64 CPU): the provider
+    is given by name with its device and precision, CPU fallback still disabled, and reports
+    name that build."""
+    _no_plugin(monkeypatch, built_in=True)
+    monkeypatch.setattr(providers, "cpu_bf16", lambda: True)
+    assert providers.openvino_backend() == "built-in"
+    options = ort.SessionOptions()
+    got = providers.session_setup(Placement("openvino", "bf16"), options, threads=2)
+    assert got == [("OpenVINOExecutionProvider", {
+        "device_type": "CPU",
+        "load_config": json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": "bf16",
+                                           "INFERENCE_NUM_THREADS": 2}}),
+    })]  # fmt: skip
+    assert options.get_session_config_entry("session.disable_cpu_ep_fallback") == "1"
+    versions = providers.versions({"backbone": Placement("openvino", "fp32")})
+    assert versions["onnxruntime-openvino"] == ort.__version__
+    assert "onnxruntime-ep-openvino" not in versions
+
+
+class _FakePlugin:
+    """An onnxruntime_ep_openvino module whose library registers but offers no device."""
+
+    @staticmethod
+    def get_library_path():
+        return "/nonexistent/libopenvino_plugin.so"
+
+    @staticmethod
+    def get_ep_name():
+        return "OpenVINOExecutionProvider"
+
+
+@pytest.mark.parametrize("built_in", [False, True])
+def test_a_plugin_without_a_device_names_openvino_s_build_or_falls_to_it(monkeypatch, built_in):
+    _no_plugin(monkeypatch, built_in)
+    monkeypatch.setitem(sys.modules, "onnxruntime_ep_openvino", _FakePlugin)
+    monkeypatch.setattr(providers.ort, "register_execution_provider_library", lambda *a: None)
+    monkeypatch.setattr(providers.ort, "get_ep_devices", lambda: [])
+    if built_in:
+        assert providers.openvino_backend() == "built-in"
+        return
+    with pytest.raises(ProviderError, match="offers no device on this unknown CPU: .*install "
+                       "onnxruntime-openvino in place of onnxruntime"):  # fmt: skip
+        providers.check_available("openvino")
+
+
+def test_bf16_is_refused_where_the_cpu_has_no_bf16_units(monkeypatch):
+    """OpenVINO takes the bf16 hint on any CPU and runs fp32 where it has no bf16 units: that
+    would be a silent change of precision, so it is an error."""
+    _no_plugin(monkeypatch, built_in=True)
+    monkeypatch.setattr(providers, "cpu_bf16", lambda: False)
+    with pytest.raises(ProviderError, match="needs a CPU with AVX-512 BF16 or AMX"):
+        providers.session_setup(Placement("openvino", "bf16"), ort.SessionOptions())
+    providers.session_setup(Placement("openvino", "fp32"), ort.SessionOptions())  # fp32 is fine
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 avx512_vnni\n", True),
+        ("flags\t\t: fpu avx512f amx_bf16 amx_tile\n", True),
+        ("flags\t\t: fpu sse4_2 avx2 fma\n", False),
+        ("processor\t: 0\n", None),  # no flags line: cannot tell
+    ],
+)
+def test_cpu_bf16_reads_the_cpu_flags(tmp_path, text, expected):
+    info = tmp_path / "cpuinfo"
+    info.write_text(text)
+    assert providers.cpu_bf16(info) is expected
+    assert providers.cpu_bf16(tmp_path / "missing") is None
 
 
 def test_a_session_that_did_not_get_its_provider_is_refused():
@@ -207,7 +291,10 @@ def test_openvino_runs_every_graph_and_fp32_matches_the_cpu_provider(exported):
     doc = fp32.describe()
     assert doc["exact"]
     assert doc["graphs"]["head"] == {"provider": "openvino", "precision": "fp32", "form": "native"}
-    assert doc["versions"]["onnxruntime-ep-openvino"]
+    backend = providers.openvino_backend()
+    assert doc["versions"][
+        {"plugin": "onnxruntime-ep-openvino", "built-in": "onnxruntime-openvino"}[backend]
+    ]
 
     bf16 = Pipeline.from_dir(path, threads=2, provider="*=openvino", precision="bf16")
     labels, logits = bf16.segment(points, return_logits=True)
