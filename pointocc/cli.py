@@ -474,7 +474,8 @@ def _add_provider(p: argparse.ArgumentParser) -> None:
         "--provider", default="cpu", metavar="SPEC",
         help="where the graphs run: cpu (default), openvino, cuda, tensorrt (that provider on "
         "the graphs it measured faster on, cpu elsewhere), or graph=provider pairs such as "
-        "backbone=openvino,head=cpu (* = every graph); never falls back silently",
+        "backbone=openvino,head=cpu (* = every graph), a pair's precision after a colon "
+        "(head=openvino:fp32); never falls back silently",
     )  # fmt: skip
     p.add_argument(
         "--precision", default="fp32", choices=["fp32", "bf16", "fp16"],

@@ -16,7 +16,9 @@ Providers (`--provider`):
 
 A placement spec is a provider name, applied where that provider measured faster than the CPU
 provider (`PREFERRED`; every other graph stays on cpu), or `graph=provider` pairs separated by
-commas, with `*` for every graph (`*=openvino`, `backbone=openvino,head=cpu`).
+commas, with `*` for every graph (`*=openvino`, `backbone=openvino,head=cpu`). A pair may name
+its graph's precision, `graph=provider:precision`, which wins over the run's precision for that
+graph (`*=openvino:bf16,head=openvino:fp32`: the point head exact, every other graph at bf16).
 
 A provider never falls back silently: one that is not installed or finds no device fails with a
 line that says what to install, sessions are created with onnxruntime's CPU fallback disabled
@@ -131,8 +133,15 @@ def parse_placement(
 ) -> dict[str, str]:
     """A placement spec -> {graph: provider name} for the given graphs (see the module doc); a
     provider name alone places the graphs `PREFERRED` lists for it at `precision`."""
+    return {g: name for g, (name, _) in _parse(spec, graphs, precision).items()}
+
+
+def _parse(
+    spec: str | dict[str, str] | None, graphs: tuple[str, ...], precision: str
+) -> dict[str, tuple[str, str | None]]:
+    """{graph: (provider name, the precision its pair names, or None)}."""
     if spec is None or spec == "":
-        return dict.fromkeys(graphs, "cpu")
+        return dict.fromkeys(graphs, ("cpu", None))
     if isinstance(spec, dict):
         pairs = list(spec.items())
     elif "=" not in spec:
@@ -143,7 +152,7 @@ def parse_placement(
                 "graph=provider pairs (e.g. backbone=openvino,head=cpu)"
             )
         preferred = PREFERRED.get((name, precision), PREFERRED[(name, PRECISIONS[name][0])])
-        return {g: name if g in preferred else "cpu" for g in graphs}
+        return {g: (name if g in preferred else "cpu", None) for g in graphs}
     else:
         pairs = []
         for item in spec.split(","):
@@ -154,14 +163,18 @@ def parse_placement(
                     "backbone=openvino,head=cpu or a provider name alone"
                 )
             pairs.append((graph.strip(), name.strip()))
-    out = dict.fromkeys(graphs, "cpu")
-    for graph, name in pairs:
+    out: dict[str, tuple[str, str | None]] = dict.fromkeys(graphs, ("cpu", None))
+    for graph, value in pairs:
+        name, sep, named = value.partition(":")
+        name, named = name.strip(), (named.strip() if sep else None)
         if name not in PROVIDERS:
             raise ProviderError(f"unknown provider {name!r}; choose one of {', '.join(PROVIDERS)}")
+        if named is not None:
+            Placement(name, named)  # raises with what the provider runs
         if graph == "*":
-            out = dict.fromkeys(graphs, name)
+            out = dict.fromkeys(graphs, (name, named))
         elif graph in graphs:
-            out[graph] = name
+            out[graph] = (name, named)
         else:
             raise ProviderError(
                 f"placement names graph {graph!r}; this model has {', '.join(graphs)} (or *)"
@@ -172,17 +185,23 @@ def parse_placement(
 def resolve_placement(
     spec: str | dict[str, str] | None, precision: str | None, graphs: tuple[str, ...]
 ) -> dict[str, Placement]:
-    """{graph: Placement}: providers from the spec; `precision` (None: fp32) applies to every graph
-    whose provider runs it, the others stay fp32. A reduced precision that no graph's provider
-    runs is an error, never ignored."""
+    """{graph: Placement}: providers from the spec; a precision a pair names applies to its
+    graph, and `precision` (None: fp32) to every other graph whose provider runs it, the rest
+    staying fp32. A reduced precision that no graph's provider runs is an error, never ignored."""
     precision = precision or "fp32"
-    names = parse_placement(spec, graphs, precision)
+    parsed = _parse(spec, graphs, precision)
     out = {}
-    for graph, name in names.items():
-        p = precision if precision in PRECISIONS[name] else "fp32"
+    for graph, (name, named) in parsed.items():
+        p = named or (precision if precision in PRECISIONS[name] else "fp32")
         out[graph] = Placement(name, p)
-    if precision != "fp32" and all(pl.precision == "fp32" for pl in out.values()):
-        Placement(next(iter(names.values()), "cpu"), precision)  # raises with the reason
+    if precision != "fp32" and not any(p.precision == precision for p in out.values()):
+        unnamed = [name for name, named in parsed.values() if named is None]
+        if unnamed:
+            Placement(unnamed[0], precision)  # raises with the reason
+        raise ProviderError(
+            f"--precision {precision} applies to no graph: every pair of the placement names "
+            "its own precision"
+        )
     return out
 
 

@@ -99,6 +99,22 @@ def test_precision_applies_where_the_provider_runs_it_and_is_never_ignored():
         Placement("tensorrt", "bf16")
 
 
+def test_a_pair_may_name_its_graph_s_precision():
+    """`graph=provider:precision` keeps one graph exact (here the point head) while the rest
+    runs at bf16."""
+    bf16, fp32 = Placement("openvino", "bf16"), Placement("openvino", "fp32")
+    placed = resolve_placement("*=openvino:bf16,head=openvino:fp32", None, SEG)
+    assert placed == {"projector": bf16, "backbone": bf16, "head": fp32}
+    # a named precision wins over the run's; the run's applies to the pairs that name none
+    placed = resolve_placement("*=openvino,grid_head=openvino:fp32", "bf16", OCC)
+    assert placed == {"projector": bf16, "backbone": bf16, "head": bf16, "grid_head": fp32}
+    assert parse_placement("backbone=openvino:bf16", SEG)["backbone"] == "openvino"
+    with pytest.raises(ProviderError, match="cpu provider runs fp32 graphs at fp32, not 'bf16'"):
+        resolve_placement("backbone=cpu:bf16", None, SEG)
+    with pytest.raises(ProviderError, match="--precision bf16 applies to no graph"):
+        resolve_placement("*=openvino:fp32", "bf16", SEG)
+
+
 @pytest.mark.skipif(
     "CUDAExecutionProvider" in ort.get_available_providers(), reason="CUDA is available here"
 )
