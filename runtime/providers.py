@@ -253,7 +253,7 @@ def _openvino() -> list | str:
 
 
 def openvino_backend() -> str:
-    """ "plugin" or "built-in": which way `--provider openvino` reaches OpenVINO here (raises
+    """Which way `--provider openvino` reaches OpenVINO here: "plugin" or "built-in" (raises
     ProviderError, saying what to install, where neither can)."""
     return BUILT_IN if _openvino() == BUILT_IN else "plugin"
 
