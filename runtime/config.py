@@ -367,7 +367,12 @@ PRESETS: dict[str, PointOccConfig] = {
     # already coarser than occ's coarse grid (0.4 m), and coarsened once more a perfect fit of
     # the training grid scores only 70% geometry IoU on synthetic scenes (a one-voxel road
     # becomes two). occ's x2 upsampling is tested on its own and on a nano-occ at ratio 2.
-    "nano-occ": _nano("nano-occ", "occ", (128, 192, 16), groups=4).replace(occ_coarse_ratio=1),
+    # Its decoder is twice nano-seg's (neck 64, head hidden 128): +1.6 points of held-out mIoU at
+    # 10 epochs of synthetic:64 and +1.8 at 30 (23.6% against 21.8%), for about 1.5x the
+    # training time a frame; twice the z cells (32) measured nothing at 10 epochs.
+    "nano-occ": _nano("nano-occ", "occ", (128, 192, 16), groups=4).replace(
+        occ_coarse_ratio=1, neck_channels=64, head_hidden=128
+    ),
     "nano-seg": _nano("nano-seg", "seg", (64, 44, 16), groups=8),
     # nano-seg with SemanticKITTI's class set (train with semantickitti:PATH).
     "nano-seg-kitti": _nano("nano-seg-kitti", "seg", (64, 44, 16), groups=8).replace(

@@ -42,10 +42,10 @@ def graph_files(config) -> list[tuple[str, str, str]]:
 ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64"}
 
 #: Static shapes at the graph boundaries, worked out by hand from the nano presets (C = 32,
-#: hidden 64, 17 classes, 3 x 3 taps per plane): nano-seg's partition is 64 x 44 x 16, so its
-#: neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is 128 x 192 x 16 (rows 64 * 96, 96 * 8,
-#: 8 * 64) and its head answers the full grid, of height 16, so its grid table is
-#: (192 + 128, 16 * 64).
+#: 17 classes, 3 x 3 taps per plane; head hidden 64 for nano-seg, 128 for nano-occ): nano-seg's
+#: partition is 64 x 44 x 16, so its neck rows are 32 * 22, 22 * 8 and 8 * 32; nano-occ's is
+#: 128 x 192 x 16 (rows 64 * 96, 96 * 8, 8 * 64) and its head answers the full grid, of height
+#: 16, so its grid table is (192 + 128, 16 * 128).
 BOUNDARIES = {
     "nano-seg": {
         "projector.hw": [1, 32, 64, 44], "projector.wd": [1, 32, 44, 16],
@@ -59,9 +59,9 @@ BOUNDARIES = {
     "nano-occ": {
         "projector.hw": [1, 32, 128, 192], "projector.wd": [1, 32, 192, 16],
         "projector.dh": [1, 32, 16, 128], "projector.hw_rows": ["M_hw", 4],
-        "backbone.tpv_hw": [6144, 64], "backbone.tpv_wd": [768, 64], "backbone.tpv_dh": [512, 64],
-        "backbone.grid_table": [320, 1024], "head.logits": ["Q", 17],
-        "grid_head.hw_table": ["R_hw", 64], "grid_head.side_table": ["R", 1024],
+        "backbone.tpv_hw": [6144, 128], "backbone.tpv_wd": [768, 128],
+        "backbone.tpv_dh": [512, 128], "backbone.grid_table": [320, 2048], "head.logits": ["Q", 17],
+        "grid_head.hw_table": ["R_hw", 128], "grid_head.side_table": ["R", 2048],
         "grid_head.side_matrix": ["G", "R"],
         "grid_head.logits": ["G", 16, 17],
         "point_features.point_features": ["n", 32], "planes.wd_grouped": ["M_wd", 128],
@@ -337,7 +337,9 @@ def test_static_grid_head_pads_the_last_chunk_and_changes_no_label(exported, tmp
     static = Pipeline.from_dir(static_dir)
     hw_rows, rows = row_bounds(model.config, 3000)  # the most rows any call of 3000 reads
     inputs = {s.name: s.shape for s in static.model.contracts["grid_head"].inputs}
-    assert inputs["hw_table"] == (hw_rows, 64) and inputs["side_table"] == (rows, 16 * 64)
+    hidden, height = model.config.head_hidden, model.config.occ_size[2]  # 128, 16
+    assert inputs["hw_table"] == (hw_rows, hidden)
+    assert inputs["side_table"] == (rows, height * hidden)
     assert inputs["side_matrix"] == (3000, rows)
     points = toy_sweep(4000, seed=5)
     a_labels, a_logits = static.occupancy(points, return_coarse=True)

@@ -1,4 +1,4 @@
-"""The training stack fits one frame (slow: 10-16 minutes per case on a 2-core CPU). Runs
+"""The training stack fits one frame (slow: 10-21 minutes per case on a 2-core CPU). Runs
 benchmarks/overfit.py with its defaults (500 iterations, lr 2e-3, 20 warm-up iterations, no
 augmentation) and checks the mIoU on the fitted frame itself (occupancy: on the training
 grid)."""

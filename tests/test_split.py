@@ -135,10 +135,18 @@ def test_runtime_split_path_keeps_the_labels(exported, name):
         assert rel(a, b) < REL, p
     if name == "nano-seg":
         (la, ga), (lb, gb) = split.segment(points, True), whole.segment(points, True)
+        np.testing.assert_array_equal(la, lb)
     else:
         (la, ga), (lb, gb) = split.occupancy(points, True), whole.occupancy(points, True)
+        # Logits within REL of the largest can swap a voxel's label only where its top two
+        # logits are within 2 REL of each other. Seeded weights leave such near-ties (about
+        # 100 of 262k voxels with nano-occ's wide decoder; one swapped label), so labels must
+        # agree everywhere else, and overall at the export's parity bar (99.99%).
+        top2 = np.sort(gb, axis=0)[-2:]
+        tie = top2[1] - top2[0] <= 2 * REL * np.abs(gb).max()
+        np.testing.assert_array_equal(la[~tie], lb[~tie])
+        assert (la == lb).mean() >= 0.9999
     assert rel(ga, gb) < REL
-    np.testing.assert_array_equal(la, lb)
     assert "projector" in split.timings
 
 
