@@ -28,6 +28,7 @@ and each session is checked to hold the provider it asked for.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -267,9 +268,10 @@ def _plugin_version() -> str:
         return "(unknown version)"
 
 
+@functools.cache
 def cpu_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
     """Whether this CPU has bf16 units (`BF16_FLAGS`), or None where it cannot be told (no
-    readable cpuinfo: not Linux)."""
+    readable cpuinfo: not Linux). Read once per file and process."""
     try:
         lines = Path(cpuinfo).read_text().splitlines()
     except OSError:
@@ -278,6 +280,20 @@ def cpu_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
         if line.startswith("flags"):
             return any(f in line.partition(":")[2].split() for f in BF16_FLAGS)
     return None
+
+
+@functools.cache
+def cpu_name(cpuinfo: str | Path = "/proc/cpuinfo") -> str:
+    """The CPU's model name ("AMD EPYC 9R14"), or "CPU" where it cannot be read (not Linux):
+    what OpenVINO's own build runs on, which onnxruntime does not report."""
+    try:
+        lines = Path(cpuinfo).read_text().splitlines()
+    except OSError:
+        return "CPU"
+    for line in lines:
+        if line.startswith("model name"):
+            return line.partition(":")[2].strip() or "CPU"
+    return "CPU"
 
 
 def check_precision(placement: Placement) -> None:
@@ -360,7 +376,7 @@ def versions(placements: dict[str, Placement]) -> dict[str, str]:
     if any(p.provider == "openvino" for p in placements.values()):
         if _openvino() == BUILT_IN:
             out["onnxruntime-openvino"] = ort.__version__
-            out["openvino_device"] = "CPU"
+            out["openvino_device"] = cpu_name()
             return out
         dev = _openvino()[0]
         out["onnxruntime-ep-openvino"] = dev.ep_metadata.get("version", "?")
@@ -380,6 +396,7 @@ __all__ = [
     "check_precision",
     "check_session",
     "cpu_bf16",
+    "cpu_name",
     "graph_forms",
     "openvino_backend",
     "parse_placement",

@@ -75,6 +75,11 @@ def main(seg_dir: str, occ_dir: str) -> int:
     ref_grid = Pipeline.from_dir(occ_dir, threads=2).occupancy(points)
     occ = Pipeline.from_dir(occ_dir, threads=2, provider="openvino")
     assert occ.forms == {"head": "native", "grid_head": "native"}, occ.forms
+    preferred = providers.PREFERRED[("openvino", "fp32")]
+    for name, session in occ.sessions.items():
+        want = "OpenVINOExecutionProvider" if name in preferred else "CPUExecutionProvider"
+        got = session.session.get_providers()[0]
+        assert got == want, (name, got, want)
     grid = occ.occupancy(points)
     assert grid.shape == ref_grid.shape and (grid == ref_grid).mean() > 0.9999
 

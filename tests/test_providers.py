@@ -162,8 +162,10 @@ def test_openvino_s_own_build_of_onnxruntime_serves_where_the_plugin_is_absent(m
                                            "INFERENCE_NUM_THREADS": 2}}),
     })]  # fmt: skip
     assert options.get_session_config_entry("session.disable_cpu_ep_fallback") == "1"
+    monkeypatch.setattr(providers, "cpu_name", lambda: "AMD EPYC 9R14")
     versions = providers.versions({"backbone": Placement("openvino", "fp32")})
     assert versions["onnxruntime-openvino"] == ort.__version__
+    assert versions["openvino_device"] == "AMD EPYC 9R14"
     assert "onnxruntime-ep-openvino" not in versions
 
 
@@ -217,6 +219,15 @@ def test_cpu_bf16_reads_the_cpu_flags(tmp_path, text, expected):
     info.write_text(text)
     assert providers.cpu_bf16(info) is expected
     assert providers.cpu_bf16(tmp_path / "missing") is None
+
+
+def test_cpu_name_reads_the_model_name(tmp_path):
+    info, bare = tmp_path / "cpuinfo", tmp_path / "bare"  # read once per file (cached)
+    info.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9R14\n")
+    bare.write_text("processor\t: 0\n")
+    assert providers.cpu_name(info) == "AMD EPYC 9R14"
+    assert providers.cpu_name(bare) == "CPU"
+    assert providers.cpu_name(tmp_path / "missing") == "CPU"
 
 
 def test_a_session_that_did_not_get_its_provider_is_refused():
