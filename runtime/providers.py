@@ -269,31 +269,30 @@ def _plugin_version() -> str:
 
 
 @functools.cache
-def cpu_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
-    """Whether this CPU has bf16 units (`BF16_FLAGS`), or None where it cannot be told (no
-    readable cpuinfo: not Linux). Read once per file and process."""
+def _cpuinfo(cpuinfo: str | Path, field: str) -> str | None:
+    """The value of the first `field` line of a /proc/cpuinfo-style file, or None where the file
+    cannot be read (not Linux) or has no such line. Read once per file, field and process."""
     try:
         lines = Path(cpuinfo).read_text().splitlines()
     except OSError:
         return None
     for line in lines:
-        if line.startswith("flags"):
-            return any(f in line.partition(":")[2].split() for f in BF16_FLAGS)
+        if line.startswith(field):
+            return line.partition(":")[2].strip()
     return None
 
 
-@functools.cache
+def cpu_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU has bf16 units (`BF16_FLAGS`), or None where it cannot be told (no
+    readable cpuinfo: not Linux)."""
+    flags = _cpuinfo(cpuinfo, "flags")
+    return None if flags is None else any(f in flags.split() for f in BF16_FLAGS)
+
+
 def cpu_name(cpuinfo: str | Path = "/proc/cpuinfo") -> str:
     """The CPU's model name ("AMD EPYC 9R14"), or "CPU" where it cannot be read (not Linux):
     what OpenVINO's own build runs on, which onnxruntime does not report."""
-    try:
-        lines = Path(cpuinfo).read_text().splitlines()
-    except OSError:
-        return "CPU"
-    for line in lines:
-        if line.startswith("model name"):
-            return line.partition(":")[2].strip() or "CPU"
-    return "CPU"
+    return _cpuinfo(cpuinfo, "model name") or "CPU"
 
 
 def check_precision(placement: Placement) -> None:

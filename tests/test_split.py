@@ -12,6 +12,7 @@ import torch
 from pointocc.model import PointOcc, projector_inputs
 from pointocc.model.deploy.split import norm_widths
 from pointocc.model.projector import group_max
+from pointocc_export.parity import MIN_LABEL_AGREEMENT
 from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.contract import NORM_WIDTHS, SPLIT_GRAPHS
 from pointocc_runtime.model_dir import ModelDirError
@@ -141,11 +142,11 @@ def test_runtime_split_path_keeps_the_labels(exported, name):
         # Logits within REL of the largest can swap a voxel's label only where its top two
         # logits are within 2 REL of each other. Seeded weights leave such near-ties (about
         # 100 of 262k voxels with nano-occ's wide decoder; one swapped label), so labels must
-        # agree everywhere else, and overall at the export's parity bar (99.99%).
+        # agree everywhere else, and overall at the export's parity bar.
         top2 = np.sort(gb, axis=0)[-2:]
         tie = top2[1] - top2[0] <= 2 * REL * np.abs(gb).max()
         np.testing.assert_array_equal(la[~tie], lb[~tie])
-        assert (la == lb).mean() >= 0.9999
+        assert (la == lb).mean() >= MIN_LABEL_AGREEMENT
     assert rel(ga, gb) < REL
     assert "projector" in split.timings
 
