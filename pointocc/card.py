@@ -3,16 +3,20 @@
 What it was exported from (config, weights source and fingerprint), how (precision, opset,
 toolkit, torch and onnx versions), where it was checked (the export's parity run, on
 onnxruntime's CPU provider in fp32, against the PyTorch model) and with what result, and every
-file with its size and sha256 (checked against the manifest).
+file with its size and sha256 (checked against the manifest); and, where `pointocc tune` wrote
+one, the placement measured for the directory and whether it holds on this machine.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 from pointocc_runtime.contract import form_key
-from pointocc_runtime.model_dir import MANIFEST, read_model_dir, sha256_file
+from pointocc_runtime.model_dir import MANIFEST, ModelDir, read_model_dir, sha256_file
+from pointocc_runtime.providers import ProviderError
+from pointocc_runtime.tune import PLACEMENT_FILE, TUNED, load_tuned
 
 #: Where the exporter's own parity check runs (`pointocc_export.exporter`: Pipeline.from_dir
 #: with the default placement).
@@ -62,7 +66,25 @@ def model_card(path: str | Path) -> dict[str, Any]:
             "graphs_max_rel": {g: v["max_rel"] for g, v in parity.get("graphs", {}).items()},
         },
         "files": files,
+        "tuned": _tuned(model),
     }
+
+
+def _tuned(model: ModelDir) -> dict[str, Any] | None:
+    """The directory's placement.json: {precision: placement, or why it does not hold here}."""
+    if not (model.path / PLACEMENT_FILE).is_file():
+        return None
+    out: dict[str, Any] = {"file": str(model.path / PLACEMENT_FILE), "placements": {}}
+    try:
+        precisions = json.loads((model.path / PLACEMENT_FILE).read_text())["placements"]
+    except (OSError, ValueError, KeyError, TypeError):
+        precisions = {"fp32": None}
+    for precision in precisions:
+        try:
+            out["placements"][precision] = load_tuned(model, TUNED, precision)[0]
+        except ProviderError as err:
+            out["placements"][precision] = f"not usable here: {err}"
+    return out
 
 
 def format_card(card: dict[str, Any]) -> str:
@@ -95,6 +117,11 @@ def format_card(card: dict[str, Any]) -> str:
     if par["graphs_max_rel"]:
         per = ", ".join(f"{g} {v:.1e}" for g, v in par["graphs_max_rel"].items())
         lines.append(f"parity      max_rel per graph: {per}; rewrite {par['rewrite_max_rel']:.1e}")
+    tuned = card.get("tuned")
+    for precision, placement in (tuned or {}).get("placements", {}).items():
+        if isinstance(placement, dict):
+            placement = ", ".join(f"{g} {p}" for g, p in placement.items())
+        lines.append(f"tuned       --provider tuned --precision {precision}: {placement}")
     lines.append("files")
     for name, f in card["files"].items():
         ok = "" if f.get("matches_manifest", True) else "  MISMATCH: differs from the manifest"

@@ -324,6 +324,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from pointocc_runtime.tune import MAX_EXTRA_MB, PLACEMENT_FILE, format_tune, tune
+
+    providers = tuple(p.strip() for p in args.providers.split(",")) if args.providers else None
+    if args.runs < 1:
+        raise ValueError(f"--runs must be at least 1, got {args.runs}")
+    budget = MAX_EXTRA_MB if args.max_extra_mb is None else args.max_extra_mb
+    doc = tune(
+        args.model, _load_points(args), providers=providers, runs=args.runs,
+        threads=args.threads, max_extra_mb=None if budget < 0 else budget,
+        memory=not args.no_memory, out=args.out, source=args.points or "generated",
+        log=lambda line: print(line, file=sys.stderr),
+    )  # fmt: skip
+    print(json.dumps(doc, indent=2) if args.json else format_tune(doc))
+    print(f"wrote {args.out or Path(args.model) / PLACEMENT_FILE}", file=sys.stderr)
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import main_train
 
@@ -475,7 +493,8 @@ def _add_provider(p: argparse.ArgumentParser) -> None:
         help="where the graphs run: cpu (default), openvino, cuda, tensorrt (that provider on "
         "the graphs it measured faster on, cpu elsewhere), or graph=provider pairs such as "
         "backbone=openvino,head=cpu (* = every graph), a pair's precision after a colon "
-        "(head=openvino:fp32); never falls back silently",
+        "(head=openvino:fp32), or tuned (what pointocc tune measured fastest on this machine, "
+        "MODEL/placement.json; or a placement file's path); never falls back silently",
     )  # fmt: skip
     p.add_argument(
         "--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
@@ -617,6 +636,34 @@ def build_parser() -> argparse.ArgumentParser:
     _add_provider(p)
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser(
+        "tune", help="measure each graph on each provider here; write the fastest placement"
+    )
+    p.add_argument("--model", required=True, help="model directory")
+    _add_points(p)
+    p.add_argument(
+        "--providers", default=None, metavar="LIST",
+        help="providers to measure against cpu, comma-separated (default: every one usable "
+        "here; one named here that is not usable is an error)",
+    )  # fmt: skip
+    p.add_argument("--runs", type=int, default=5, help="timed runs of each graph (default 5)")
+    p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
+    p.add_argument(
+        "--max-extra-mb", type=float, default=None, metavar="MB",
+        help="refuse a placement whose frame takes more than this above the cpu provider's "
+        "peak memory (default 256; negative: no bound)",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-memory", action="store_true",
+        help="skip the memory measurement (a child process per placement checked, each running "
+        "the frame twice)",
+    )  # fmt: skip
+    p.add_argument(
+        "--out", default=None, help="placement file to write (default MODEL/placement.json)"
+    )
+    p.add_argument("--json", action="store_true", help="print the file's document")
+    p.set_defaults(func=_cmd_tune)
 
     sources = (
         "synthetic[:N], folder:PATH[:GLOB], nuscenes:ROOT[:VER[:OCCROOT]], "

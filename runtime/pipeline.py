@@ -30,6 +30,7 @@ from .providers import graph_forms, resolve_placement, versions
 from .sampling import GridChunk, GridTables, grid_chunks, grid_tables, point_tables
 from .session import GraphSession
 from .split import POINT_CHUNK, SPLIT_ABOVE, split_planes
+from .tune import is_tuned, load_tuned
 from .upsample import grid_labels
 
 #: onnxruntime memory arena per graph (see `GraphSession`).
@@ -145,7 +146,8 @@ class Pipeline:
         threads: intra-op threads per graph (None: one per core).
         provider: where the graphs run, a placement spec (`providers`): "cpu" (default),
             "openvino" (its measured graphs on OpenVINO, the rest on cpu), "backbone=openvino",
-            "*=openvino", or {graph: provider}.
+            "*=openvino", {graph: provider}, or "tuned" (the placement `pointocc tune` measured
+            on this machine, the model directory's placement.json) or a placement file's path.
         precision: "fp32" (default, exact), or "bf16" / "fp16" on the graphs whose provider runs
             it. The model directory's own precision (`pointocc export --precision`) is separate.
         bounds: points beyond these (or not finite) are refused (`preprocess.PointBounds`;
@@ -173,6 +175,12 @@ class Pipeline:
         self.model = model
         self.threads = check_threads(threads)
         self.config: PointOccConfig = model.config
+        #: the placement file (`tune`) the placement came from, or None
+        self.tuned_from: Path | None = None
+        if is_tuned(provider):
+            # each graph's precision is the file's; graphs it does not place stay cpu fp32
+            provider, self.tuned_from = load_tuned(model, provider, precision)
+            precision = None
         self.placement = resolve_placement(provider, precision, tuple(model.contracts))
         #: {graph: the other form it runs in (`contract.FORMS`)}; absent: its default form
         self.forms = graph_forms(self.placement, model.forms)
@@ -238,6 +246,7 @@ class Pipeline:
             "exact": self.model.precision == "fp32"
             and all(p.exact for p in self.placement.values()),
             "versions": versions(self.placement),
+            "placement_file": None if self.tuned_from is None else str(self.tuned_from),
         }
 
     def _fixed(self, graph: str) -> int | None:

@@ -83,6 +83,30 @@ def main(seg_dir: str, occ_dir: str) -> int:
     grid = occ.occupancy(points)
     assert grid.shape == ref_grid.shape and (grid == ref_grid).mean() > 0.9999
 
+    # the measured placement: every graph measured on both providers, every fp32 choice exact,
+    # and the pipeline it places holds the providers the file names
+    from pointocc_runtime.tune import EXACT_MAX_REL, MAX_EXTRA_MB, tune
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "placement.json"
+        doc = tune(occ_dir, points, providers=("openvino",), runs=1, threads=2, out=out)
+        for graph, measured in doc["graphs"].items():
+            assert {"cpu:fp32", "openvino:fp32"} <= set(measured), (graph, list(measured))
+            assert measured["openvino:fp32"]["max_rel"] <= EXACT_MAX_REL, (graph, measured)
+        assert ("bf16" in doc["placements"]) == (providers.cpu_bf16() is not False), doc
+        for precision, frame in doc["frames"].items():  # measured, and within the bound
+            assert 0 < frame["peak_mb"] <= doc["cpu_peak_mb"] + MAX_EXTRA_MB, (precision, frame)
+        for precision, chosen in doc["placements"].items():
+            tuned = Pipeline.from_dir(occ_dir, threads=2, provider=str(out), precision=precision)
+            for graph, placement in chosen.items():
+                want = providers.ORT_NAMES[placement.partition(":")[0]]
+                got = tuned.sessions[graph].session.get_providers()[0]
+                assert got == want, (precision, graph, got, want)
+            if precision == "fp32":
+                tuned_grid = tuned.occupancy(points)
+                assert (tuned_grid == ref_grid).mean() > 0.9999
+        print("tune:", doc["placements"], doc["cpu_peak_mb"], doc["frames"])
+
     # the command line: infer on OpenVINO writes what the pipeline computes
     with tempfile.TemporaryDirectory() as tmp:
         sweep = Path(tmp) / "sweep.pcd.bin"

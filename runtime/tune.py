@@ -1,0 +1,467 @@
+"""A placement measured on this machine: each graph timed on each provider and precision, the
+fastest that keeps its bounds chosen, written next to the model as placement.json.
+
+    pointocc tune --model DIR --points SWEEP              # writes DIR/placement.json
+    pointocc infer --model DIR --points SWEEP --provider tuned [--precision bf16]
+
+`PREFERRED` (`providers`) is one table measured on one machine; which provider wins a graph
+depends on the CPU, its matrix units, the provider's version and the model. `measure` runs every
+graph of one real frame (the CPU pipeline's own intermediate results) on every candidate
+placement, alternately in one process so they see the same machine state, and records its median
+time and its largest difference from the CPU provider. `choose` ranks, per run precision, the
+combinations of per-graph candidates by their frame time, each graph's candidate being:
+
+- exact where it runs fp32: max_rel against the CPU provider <= `EXACT_MAX_REL` (reduced
+  precisions are judged by their labels end to end, `pointocc parity`, not per graph);
+- faster than the CPU provider by `MIN_GAIN` (a smaller gain is timing noise; the CPU provider
+  is the default and the reference).
+
+`tune` runs the fastest combination through the whole pipeline in a child process, twice over
+the frame (a stream's steady state: the sessions hold what their first run allocated), and keeps
+it where its peak memory is at most `max_extra_mb` above the CPU provider's everywhere, else
+measures the next (with every `occ` graph on OpenVINO fp32 the frame peaks 0.46 GB above the
+CPU provider's). Memory is measured, not predicted from the graphs' own
+figures: a graph's peak alone says little about the frame's, where the stages' buffers and
+arenas overlap.
+
+The file records the machine (CPU model, core count, onnxruntime and plugin versions) and the
+model directory's manifest hash; `load_tuned` refuses a file measured for another export or on
+another machine, saying to re-run the tuner, rather than run a placement nobody measured here.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import PLANES
+from .io import write_atomic
+from .model_dir import MANIFEST, ModelDir, sha256_file
+from .providers import (
+    PRECISIONS,
+    PROVIDERS,
+    Placement,
+    ProviderError,
+    check_available,
+    check_precision,
+    cpu_name,
+    graph_forms,
+    versions,
+)
+
+PLACEMENT_FILE = "placement.json"
+FORMAT = "pointocc-placement"
+FORMAT_VERSION = 1
+#: A graph on another provider at fp32 must match the CPU provider's output to this, relative to
+#: its largest value: the exact bound of the parity check (`pointocc parity`), which measures
+#: the CPU provider itself within about 1e-6 of PyTorch.
+EXACT_MAX_REL = 1e-4
+#: Speed-up over the CPU provider a candidate needs to replace it: a smaller one is within the
+#: spread of medians on a shared machine, and not worth a second provider's start-up.
+MIN_GAIN = 1.05
+#: Default bound, in MB, on how far a placement's frame may peak above the CPU provider's: with
+#: every `occ` graph on OpenVINO fp32 the frame peaks 0.46 GB above it (0.65 GB in one
+#: `pointocc infer`), past 3 GB; with the projector left on the CPU provider, below it.
+MAX_EXTRA_MB = 256.0
+#: {precision: the providers that run it}.
+PRECISIONS_OF = {
+    prec: tuple(p for p in PROVIDERS if prec in PRECISIONS[p])
+    for prec in {q for qs in PRECISIONS.values() for q in qs}
+}
+#: The name `--provider` takes for this file.
+TUNED = "tuned"
+#: Combinations `tune` measures the memory of, fastest first, before it keeps the CPU provider
+#: everywhere.
+MAX_TRIES = 4
+#: Frames the memory measurement runs: from the second on, a stream's steady state.
+MEMORY_FRAMES = 2
+#: The child process that measures memory.
+PIPELINE_PROBE = "import sys; import pointocc_runtime.tune as t; t._pipeline_probe(*sys.argv[1:])"
+
+
+def frame_feeds(pipeline: Any, points: np.ndarray) -> dict[str, tuple[list[dict], int]]:
+    """{graph: (the feeds of the calls timed, how many times they repeat per frame)} from one CPU
+    run of the frame: every call of the grid head (their side rows differ), one call of the point
+    head (its calls differ only in their queries)."""
+    from .pipeline import projector_feed
+    from .sampling import point_tables
+
+    prepared = pipeline.prepare(points)
+    feeds = {"projector": ([projector_feed(prepared)], 1)}
+    planes = pipeline.sessions["projector"].run(feeds["projector"][0][0])
+    feeds["backbone"] = ([dict(zip(PLANES, planes))], 1)
+    backbone = pipeline.sessions["backbone"]
+    tpv = dict(zip(backbone.contract.output_names, backbone.run(feeds["backbone"][0][0])))
+    if pipeline.config.task == "occ":  # occupancy frames use the grid head only
+        tables = tpv["tpv_hw"], tpv["grid_table"]
+        feeds["grid_head"] = ([c.inputs(*tables) for c in pipeline.grid_chunks()], 1)
+        return feeds
+    chunk = pipeline.model.query_chunk
+    tables = point_tables(prepared.queries[:chunk], pipeline.config)
+    head = {**pipeline._feed("head", tpv), **tables}
+    feeds["head"] = ([head], -(-len(prepared.queries) // chunk))
+    return feeds
+
+
+def candidates(providers: tuple[str, ...] | None = None) -> tuple[list[Placement], dict]:
+    """(the placements to measure, the CPU provider's first; {"provider:precision": why it is
+    left out}). `providers` None: every provider usable here, each left out with its reason;
+    a provider named in `providers` that cannot run here raises ProviderError instead."""
+    named = providers is not None
+    out, skipped = [Placement("cpu", "fp32")], {}
+    for provider in providers if named else PROVIDERS[1:]:
+        if provider not in PROVIDERS:
+            raise ProviderError(
+                f"unknown provider {provider!r}; choose from {', '.join(PROVIDERS)}"
+            )
+        if provider == "cpu":
+            continue
+        try:
+            check_available(provider)
+        except ProviderError as err:
+            if named:
+                raise
+            skipped[provider] = str(err)
+            continue
+        for precision in PRECISIONS[provider]:
+            placement = Placement(provider, precision)
+            try:
+                check_precision(placement)
+            except ProviderError as err:
+                skipped[f"{provider}:{precision}"] = str(err)
+                continue
+            out.append(placement)
+    return out, skipped
+
+
+def _name(p: Placement) -> str:
+    return f"{p.provider}:{p.precision}"
+
+
+def measure(
+    pipeline: Any, points: np.ndarray, placements: list[Placement], runs: int = 5
+) -> dict[str, dict[str, dict]]:
+    """{graph: {"provider:precision": {median_ms, speedup, max_rel, form}}} for one frame;
+    `placements[0]` is the reference (the CPU provider) and `pipeline` a CPU pipeline of the
+    model (its sessions are closed here: each candidate opens its own)."""
+    from .pipeline import ARENA
+    from .session import GraphSession
+
+    model: ModelDir = pipeline.model
+    feeds = frame_feeds(pipeline, points)
+    pipeline.sessions.clear()
+    doc: dict[str, dict[str, dict]] = {}
+    for graph, (calls, repeat) in feeds.items():
+        contract = model.contracts[graph]
+        forms = {_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
+        sessions = {
+            _name(p): GraphSession(
+                model.graph_path(graph, forms[_name(p)]), contract, pipeline.threads, p,
+                ARENA[graph],
+            )
+            for p in placements
+        }  # fmt: skip
+        first = {k: [s.run(f) for f in calls][0] for k, s in sessions.items()}  # and warm-up
+        times: dict[str, list[float]] = {k: [] for k in sessions}
+        for _ in range(runs):  # alternately, so that each sees the same machine state
+            for k, s in sessions.items():
+                t0 = time.perf_counter()
+                for f in calls:
+                    s.run(f)
+                times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
+        del sessions
+        ref = _name(placements[0])
+        row = {}
+        for p in placements:
+            k = _name(p)
+            rel = max(
+                float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-30))
+                for a, b in zip(first[k], first[ref])
+            )
+            row[k] = {"median_ms": statistics.median(times[k]), "max_rel": rel, "form": forms[k]}
+        for k in row:
+            row[k]["speedup"] = row[ref]["median_ms"] / row[k]["median_ms"]
+        doc[graph] = row
+    return doc
+
+
+def _child(code: str, args: list[str], what: str) -> Any:
+    """Run `code` in a fresh interpreter with `args`; its last line of output, as JSON."""
+    child = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, check=False
+    )
+    if child.returncode != 0:
+        raise RuntimeError(
+            f"measuring {what} failed (exit {child.returncode}): {child.stderr.strip()[-2000:]}"
+        )
+    return json.loads(child.stdout.strip().splitlines()[-1])
+
+
+def pipeline_memory_mb(
+    model_dir: Path, points: np.ndarray, spec: dict[str, str], threads: int | None
+) -> float | None:
+    """Peak resident memory (MB) of a fresh process that runs the frame `MEMORY_FRAMES` times
+    through the whole pipeline placed by `spec` ({graph: "provider:precision"}); None where the
+    OS does not report it (not Linux)."""
+    with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
+        cloud = Path(tmp) / "points.npy"
+        np.save(cloud, points)
+        args = [str(model_dir), json.dumps(spec), str(cloud), str(threads or 0)]
+        return _child(PIPELINE_PROBE, args, "the pipeline's memory")
+
+
+def _memory_mb(field: str) -> float | None:
+    """A /proc/self/status field in MB (VmHWM: the peak, which unlike getrusage's ru_maxrss
+    starts afresh at exec, not at the parent's size when it forked), or None where there is
+    none (not Linux)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024  # kB
+    except OSError:
+        pass
+    return None
+
+
+def _pipeline_probe(model_dir: str, spec: str, points: str, threads: str) -> None:
+    """The child process of `pipeline_memory_mb`: prints its peak in MB."""
+    from .pipeline import Pipeline
+
+    pipeline = Pipeline.from_dir(model_dir, int(threads) or None, json.loads(spec), verify=False)
+    cloud = np.load(points)
+    for _ in range(MEMORY_FRAMES):
+        _ = pipeline.occupancy(cloud) if pipeline.config.task == "occ" else pipeline.segment(cloud)
+    print(json.dumps(_memory_mb("VmHWM")))
+
+
+def choose(
+    measured: dict[str, dict[str, dict]],
+    precision: str,
+    min_gain: float = MIN_GAIN,
+    refused: tuple[dict[str, str], ...] = (),
+) -> tuple[dict[str, str], dict[str, dict[str, str]]]:
+    """({graph: "provider:precision"}, {graph: {candidate: verdict}}) for runs at `precision`
+    (see the module doc): of the combinations of each graph's candidates at fp32 or at
+    `precision` that keep the exact bound and the gain, the one with the fastest frame that is
+    not in `refused` (combinations whose memory broke the bound); the CPU provider everywhere
+    when none is left."""
+    why: dict[str, dict[str, str]] = {}
+    options: dict[str, list[str]] = {}
+    for graph, row in measured.items():
+        why[graph], options[graph] = {"cpu:fp32": "reference"}, ["cpu:fp32"]
+        for k, m in row.items():
+            prec = k.partition(":")[2]
+            if k == "cpu:fp32" or prec not in ("fp32", precision):
+                continue
+            if prec == "fp32" and m["max_rel"] > EXACT_MAX_REL:
+                why[graph][k] = f"not exact: max_rel {m['max_rel']:.1e} > {EXACT_MAX_REL:g}"
+            elif m["speedup"] < min_gain:
+                why[graph][k] = f"{m['speedup']:.2f}x, under {min_gain:g}x"
+            else:
+                why[graph][k] = f"{m['speedup']:.2f}x"
+                options[graph].append(k)
+    graphs = list(measured)
+    combos = [dict(zip(graphs, c)) for c in itertools.product(*(options[g] for g in graphs))]
+    combos = [c for c in combos if c not in refused]
+
+    def frame_ms(combo: dict[str, str]) -> float:
+        return sum(measured[g][k]["median_ms"] for g, k in combo.items())
+
+    return min(combos, key=frame_ms, default=dict.fromkeys(graphs, "cpu:fp32")), why
+
+
+def settle(
+    measured: dict[str, dict[str, dict]],
+    precision: str,
+    frame_mb: Any,
+    ref_mb: float | None,
+    max_extra_mb: float | None = MAX_EXTRA_MB,
+) -> tuple[dict[str, str], float | None, list[dict], dict[str, dict[str, str]]]:
+    """(placement, its frame's peak MB, [{placement, peak_mb} refused], verdicts): `choose`'s
+    fastest combination whose frame, measured by `frame_mb(placement)` (None: not measured),
+    peaks at most `max_extra_mb` above `ref_mb` (the CPU provider's); after `MAX_TRIES`
+    combinations over the bound, the CPU provider everywhere."""
+    refused: list[dict] = []
+    for _ in range(MAX_TRIES):
+        spec, why = choose(measured, precision, refused=tuple(r["placement"] for r in refused))
+        mb = frame_mb(spec)
+        if max_extra_mb is None or mb is None or ref_mb is None or mb - ref_mb <= max_extra_mb:
+            return spec, mb, refused, why
+        refused.append({"placement": spec, "peak_mb": mb})
+    return dict.fromkeys(measured, "cpu:fp32"), ref_mb, refused, why
+
+
+def tune(
+    model_dir: str | Path,
+    points: np.ndarray,
+    providers: tuple[str, ...] | None = None,
+    runs: int = 5,
+    threads: int | None = None,
+    max_extra_mb: float | None = MAX_EXTRA_MB,
+    memory: bool = True,
+    out: str | Path | None = None,
+    source: str = "",
+    log: Any = None,
+) -> dict:
+    """Measure, choose a placement for every precision the candidates run (`settle`), and write
+    the file (default DIR/placement.json; written whole or not at all). Returns its document."""
+    from .pipeline import Pipeline
+
+    say = log or (lambda line: None)
+    pipeline = Pipeline.from_dir(model_dir, threads=threads)
+    path = Path(out) if out is not None else pipeline.model.path / PLACEMENT_FILE
+    if not path.parent.is_dir():  # before minutes of measuring, not after
+        raise FileNotFoundError(f"cannot write {path}: there is no folder {path.parent}")
+    placements, skipped = candidates(providers)
+    say(f"timing {', '.join(map(_name, placements))} on every graph ...")
+    measured = measure(pipeline, points, placements, runs=runs)
+    precisions = sorted({p.precision for p in placements}, key=lambda p: p != "fp32")
+    peaks: dict[str, float | None] = {}  # {placement as JSON: its frame's peak}
+
+    def frame_mb(spec: dict[str, str]) -> float | None:
+        key = json.dumps(spec, sort_keys=True)
+        if memory and key not in peaks:
+            say(f"the frame's memory with {spec} ...")
+            peaks[key] = pipeline_memory_mb(pipeline.model.path, points, spec, pipeline.threads)
+        return peaks.get(key)
+
+    ref_mb = frame_mb(dict.fromkeys(measured, "cpu:fp32"))
+    chosen, why, frames = {}, {}, {}
+    for prec in precisions:
+        spec, mb, refused, why[prec] = settle(measured, prec, frame_mb, ref_mb, max_extra_mb)
+        chosen[prec] = spec
+        frames[prec] = {"peak_mb": mb, "refused": refused}
+    doc = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "manifest_sha256": sha256_file(pipeline.model.path / MANIFEST),
+        "machine": _machine(placements),
+        "measured_on": {
+            "points": source,
+            "count": int(len(points)),
+            "runs": runs,
+            "threads": pipeline.threads,
+        },  # fmt: skip
+        "bounds": {
+            "exact_max_rel": EXACT_MAX_REL,
+            "min_gain": MIN_GAIN,
+            "max_extra_mb": max_extra_mb,
+            "memory_frames": MEMORY_FRAMES,
+        },  # fmt: skip
+        "skipped": skipped,
+        "graphs": measured,
+        "cpu_peak_mb": ref_mb,
+        "frames": frames,
+        "placements": chosen,
+        "why": why,
+    }
+    text = json.dumps(doc, indent=2) + "\n"
+    write_atomic(path, lambda tmp: Path(tmp).write_text(text))
+    return doc
+
+
+def format_tune(doc: dict) -> str:
+    """The measurement and the choices as a table."""
+    graphs = doc["graphs"]
+    keys = list(next(iter(graphs.values())))
+    lines = [
+        f"{doc['machine']['cpu']}, {doc['measured_on']['count']:,} points, median of "
+        f"{doc['measured_on']['runs']} runs (ms, speed-up over cpu, max_rel against cpu)",
+        f"{'graph':<10}" + "".join(f"{k:>28}" for k in keys),
+    ]
+    for graph, row in graphs.items():
+        cells = [
+            f"{row[k]['median_ms']:9.1f} {row[k]['speedup']:5.2f}x {row[k]['max_rel']:7.1e}"
+            for k in keys
+        ]
+        lines.append(f"{graph:<10}" + "".join(f"{c:>28}" for c in cells))
+    for name, why in doc["skipped"].items():
+        lines.append(f"not measured: {name}: {why}")
+    mb = lambda v: "-" if v is None else f"{v:.0f} MB"  # noqa: E731
+    lines.append(f"the frame's peak memory with cpu everywhere: {mb(doc['cpu_peak_mb'])}")
+    for prec, chosen in doc["placements"].items():
+        frame = doc["frames"][prec]
+        lines.append(f"--provider tuned --precision {prec} (frame's peak {mb(frame['peak_mb'])}):")
+        for graph, placement in chosen.items():
+            others = "; ".join(
+                f"{k} {v}" for k, v in doc["why"][prec][graph].items() if k != placement
+            )
+            lines.append(f"  {graph:<10} {placement:<16} ({others})")
+        for r in frame["refused"]:
+            lines.append(f"  over the memory bound: {r['placement']}, {mb(r['peak_mb'])}")
+    return "\n".join(lines)
+
+
+def _machine(placements: list[Placement]) -> dict:
+    """What a placement depends on besides the model."""
+    return {
+        "cpu": cpu_name(),
+        "cores": os.cpu_count(),
+        "versions": versions({_name(p): p for p in placements}),
+    }
+
+
+def is_tuned(spec: Any) -> bool:
+    """Whether a placement spec names a measured placement: "tuned" or a .json file."""
+    return isinstance(spec, str) and (spec == TUNED or spec.endswith(".json"))
+
+
+def load_tuned(model: ModelDir, spec: str, precision: str | None) -> tuple[dict[str, str], Path]:
+    """({graph: "provider:precision"}, the file) for runs of `model` at `precision` (None: fp32)
+    from "tuned" (the model directory's placement.json) or a file's path; ProviderError, with
+    the command that measures one, where the file is absent, unreadable, or was measured for
+    another export or on another machine."""
+    path = model.path / PLACEMENT_FILE if spec == TUNED else Path(spec)
+    precision = precision or "fp32"
+    remeasure = f"pointocc tune --model {model.path} --points SWEEP"
+    if spec != TUNED:
+        remeasure += f" --out {path}"
+    if not path.is_file():
+        raise ProviderError(f"--provider {spec}: there is no {path}; measure one here: {remeasure}")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ProviderError(f"{path} is not readable JSON ({err}); re-run {remeasure}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise ProviderError(f"{path} is not a {FORMAT} file; write one with {remeasure}")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise ProviderError(
+            f"{path} is format version {doc.get('format_version')!r}, this runtime reads "
+            f"{FORMAT_VERSION}; re-run {remeasure}"
+        )
+    if doc.get("manifest_sha256") != sha256_file(model.path / MANIFEST):
+        raise ProviderError(
+            f"{path} was measured for another export than {model.path / MANIFEST}; re-run "
+            f"{remeasure}"
+        )
+    placements = doc.get("placements", {})
+    entry = placements.get(precision)
+    if not isinstance(entry, dict):
+        raise ProviderError(
+            f"{path} holds placements for {', '.join(placements) or 'no precision'}, not "
+            f"{precision}: none of the providers it measured runs {precision} here; install "
+            f"one that does ({', '.join(PRECISIONS_OF.get(precision, ()))}) and re-run "
+            f"{remeasure}"
+        )
+    machine = doc.get("machine", {})
+    here = _machine([Placement(*v.split(":")) for v in entry.values()])
+    # the versions of onnxruntime and of the plugins this entry uses
+    used = {k: machine.get("versions", {}).get(k) for k in here["versions"]}
+    there = {**machine, "versions": used}
+    for key in ("cpu", "cores", "versions"):
+        if there.get(key) != here[key]:
+            raise ProviderError(
+                f"{path} was measured with {key} {there.get(key)!r}, this machine has "
+                f"{here[key]!r}; re-run {remeasure} here"
+            )
+    return dict(entry), path
