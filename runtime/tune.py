@@ -351,13 +351,13 @@ def tune(
             "count": int(len(points)),
             "runs": runs,
             "threads": pipeline.threads,
-        },  # fmt: skip
+        },
         "bounds": {
             "exact_max_rel": EXACT_MAX_REL,
             "min_gain": MIN_GAIN,
             "max_extra_mb": max_extra_mb,
             "memory_frames": MEMORY_FRAMES,
-        },  # fmt: skip
+        },
         "skipped": skipped,
         "graphs": measured,
         "cpu_peak_mb": ref_mb,
@@ -387,7 +387,10 @@ def format_tune(doc: dict) -> str:
         lines.append(f"{graph:<10}" + "".join(f"{c:>28}" for c in cells))
     for name, why in doc["skipped"].items():
         lines.append(f"not measured: {name}: {why}")
-    mb = lambda v: "-" if v is None else f"{v:.0f} MB"  # noqa: E731
+
+    def mb(value: float | None) -> str:
+        return "-" if value is None else f"{value:.0f} MB"
+
     lines.append(f"the frame's peak memory with cpu everywhere: {mb(doc['cpu_peak_mb'])}")
     for prec, chosen in doc["placements"].items():
         frame = doc["frames"][prec]

@@ -144,7 +144,9 @@ def _mutated(tmp_path, doc: dict, change) -> str:
         (lambda d: d["machine"]["versions"].update(onnxruntime="0.1"), None, "versions"),
         (lambda d: d.update(format="something-else"), None, "is not a pointocc-placement file"),
         (lambda d: d.update(format_version=99), None, "format version 99"),
-        (lambda d: None, "bf16", "holds placements for fp32, not bf16"),
+        # a precision the file does not hold (an fp32-only file wherever bf16 runs)
+        (lambda d: [d["placements"].pop(k) for k in list(d["placements"]) if k != "fp32"],
+         "bf16", "holds placements for fp32, not bf16"),
     ],
 )  # fmt: skip
 def test_a_placement_measured_elsewhere_is_refused(tuned, tmp_path, change, precision, expected):
