@@ -53,7 +53,13 @@ from .losses import (
     voxel_majority_labels,
 )
 from .metrics import format_table, save_json
-from .model import PointOcc, load_imagenet_swin, projector_inputs, save_checkpoint
+from .model import (
+    GridSampling,
+    PointOcc,
+    load_imagenet_swin,
+    projector_inputs,
+    save_checkpoint,
+)
 from .model.pointocc import read_payload
 
 #: The paper's run: 24 epochs of the 28,130 nuScenes training samples at a global batch of 8 (one
@@ -121,17 +127,15 @@ class LossModel(nn.Module):
         super().__init__()
         self.model = model
         config = model.config
-        if config.task == "occ":
-            self.register_buffer(
-                "occ_queries", torch.from_numpy(occupancy_queries(config)), persistent=False
-            )
+        if config.task == "occ":  # the whole grid in one call: sampled as sparse products
+            self.occ_sampling = GridSampling(config, occupancy_queries(config))
 
     def forward(self, inputs: list[Tensor], queries: Tensor, targets: dict[str, Tensor]):
         """One frame -> (loss, {term: value})."""
         config = self.model.config
         tpv = self.model.encode(*self.model.project(*inputs))
         if config.task == "occ":
-            logits = self.model.head(*tpv, self.occ_queries)  # (Q, C)
+            logits = self.model.tpv_aggregator.decode(self.occ_sampling(tpv))  # (Q, C)
             logits = logits.t().reshape(1, config.num_classes, *config.occ_coarse_size)
             terms = occupancy_loss_terms(logits, targets["occupancy"][None])
         else:

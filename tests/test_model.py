@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from pointocc.model import (
+    GridSampling,
     PointOcc,
     occupancy_labels,
     projector_inputs,
@@ -152,6 +153,49 @@ def test_head_border_padding_clamps_outside_queries():
     inside = torch.tensor([[rho - 0.5, phi - 0.5, 0.5]])
     outside = torch.tensor([[rho + 7.0, phi + 3.0, -4.0]])
     torch.testing.assert_close(head.sample(planes, outside), head.sample(planes, inside))
+
+
+def test_grid_sampling_equals_grid_sample_on_the_occupancy_grid():
+    """Training's sparse-product sampling of the whole grid (`GridSampling`) is `sample` at the
+    same queries, forward and backward: to float64 rounding in float64 (1e-12), and in float32
+    within grid_sample's own coordinate rounding (as the test above). The grid reaches past the
+    partition's outer ring, so the border clamp is exercised too."""
+    config = get_config("nano-occ")
+    head = PointOcc(config).tpv_aggregator
+    queries = occupancy_queries(config)
+    assert (queries[:, 0] > config.grid_size[0] - 0.5).any()  # clamped at the border
+    sampling = GridSampling(config, queries)
+    gen = torch.Generator().manual_seed(0)
+    f = config.neck_channels
+    planes = [
+        torch.randn(1, f, *config.plane_shape(p), generator=gen, dtype=torch.float64)
+        for p in PLANES
+    ]
+    for x in planes:
+        x.requires_grad_()
+    q64 = torch.from_numpy(queries).double()
+    expected, got = head.sample(planes, q64), sampling(planes)  # (Q, F)
+    assert got.shape == expected.shape == (queries.shape[0], f)
+    torch.testing.assert_close(got, expected, atol=1e-12, rtol=0)
+    weight = torch.randn(expected.shape, generator=gen, dtype=torch.float64)
+    grads = torch.autograd.grad((expected * weight).sum(), planes)
+    for g_expected, g_got in zip(grads, torch.autograd.grad((got * weight).sum(), planes)):
+        torch.testing.assert_close(g_got, g_expected, atol=1e-10, rtol=0)
+
+    planes32 = [x.detach().float() for x in planes]
+    step = max(float(x.diff(dim=d).abs().max()) for x in planes32 for d in (2, 3))
+    atol = 6 * float(np.spacing(np.float32(max(config.grid_size)))) * step
+    torch.testing.assert_close(
+        sampling(planes32), head.sample(planes32, torch.from_numpy(queries)), atol=atol, rtol=0
+    )
+
+
+def test_grid_sampling_refuses_queries_that_are_not_a_separable_grid():
+    config = get_config("nano-occ")
+    queries = occupancy_queries(config).copy()
+    queries[5, 0] += 0.25  # one query's rho off its column's
+    with pytest.raises(ValueError, match="separable grid"):
+        GridSampling(config, queries)
 
 
 def test_head_upsamples_x2_bilinearly_without_corner_alignment():

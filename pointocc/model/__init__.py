@@ -1,6 +1,6 @@
 """The PyTorch PointOcc model, one concept per file: projector, swin, neck, head, pointocc."""
 
-from .head import TPVHead, upsample_tpv
+from .head import GridSampling, TPVHead, upsample_tpv
 from .neck import FPN
 from .pointocc import (
     DEFAULT_QUERY_CHUNK,
@@ -19,6 +19,7 @@ from .swin import Swin, WeightsError, convert_imagenet_swin, load_imagenet_swin
 __all__ = [
     "DEFAULT_QUERY_CHUNK",
     "FPN",
+    "GridSampling",
     "CheckpointError",
     "PointOcc",
     "Projector",

@@ -11,11 +11,17 @@ grid_head graphs are exported from its exact rewrites in `pointocc.model.deploy.
 instead of upsampling and grid_sample, the last two Linears folded), and its first Linear runs
 in the backbone graph (`pointocc.model.deploy.encoder`); see docs/graphs.md, "Heads".
 
+Training answers the whole occupancy grid in one call, and there `GridSampling` takes
+`sample`'s place: the same bilinear samples of that fixed, separable grid as two sparse products
+(exact up to rounding; 3.5x faster forward and backward than grid_sample on a CPU).
+
 State-dict names follow the original `tpv_aggregator` (decoder.{0,2}, classifier).
 """
 
 from __future__ import annotations
 
+import numpy as np
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -76,3 +82,98 @@ class TPVHead(nn.Module):
     def forward(self, hw: Tensor, wd: Tensor, dh: Tensor, queries: Tensor) -> Tensor:
         """Upsampled TPV planes (1, F, U, V) x 3 + queries (Q, 3) -> logits (Q, num_classes)."""
         return self.decode(self.sample((hw, wd, dh), queries))
+
+
+def border_taps(q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """grid_sample's two linear taps along an axis of n pixels (bilinear, border padding,
+    align_corners=False) for continuous cell coordinates q (K,): pixel i sits at i + 0.5.
+
+    Returns:
+        (i0, i1, w0, w1): int64 (K,) pixel indices and float64 (K,) weights summing to 1.
+    """
+    x = np.clip(np.asarray(q, np.float64) - 0.5, 0.0, n - 1)
+    i0 = np.floor(x).astype(np.int64)
+    i1 = np.minimum(i0 + 1, n - 1)
+    w1 = x - i0
+    return i0, i1, 1.0 - w1, w1
+
+
+class GridSampling:
+    """`TPVHead.sample` at a fixed query grid whose (rho, phi) depend on the column and z on the
+    height only (the occupancy grid, `occupancy_queries`), as two sparse products per frame.
+
+    A query (column c, height h) reads HW at (rho_c, phi_c), WD at (phi_c, z_h) and DH at
+    (z_h, rho_c). WD and DH are resampled along z to the grid's heights once (a dense (Z, D)
+    map), so a column needs 2 of their rows each, and HW 4 taps per column instead of per query:
+
+        side = S_side @ [WD_z; DH_z]    (C, P + R) @ (P + R, Z * F)
+        hw   = S_hw @ HW                (C, R * P) @ (R * P, F)
+        fused[c * Z + h] = side[c, h] + hw[c]
+
+    The taps are computed in float64 from the queries (grid_sample forms its pixel coordinate
+    in float32, about one ulp of the plane's size off), so the two differ by rounding only.
+    The products run on any device (float32 sparse products; CPU-measured, see
+    docs/performance.md); their sparse matrices are built once per device and dtype and are not
+    module state (DDP broadcasts none of it).
+    """
+
+    def __init__(self, config: PointOccConfig, queries: np.ndarray):
+        """queries: float32 (C * Z, 3) (rho, phi, z) cell coordinates, C order (column slowest)."""
+        z = config.occ_coarse_size[2]
+        q = np.asarray(queries).reshape(-1, z, 3)  # (C, Z, 3)
+        columns, heights = q[:, 0, :2], q[0, :, 2]  # (C, 2), (Z,)
+        if not (np.all(q[:, :, :2] == columns[:, None]) and np.all(q[:, :, 2] == heights)):
+            raise ValueError(
+                "GridSampling needs a separable grid (rho, phi per column, z per height), "
+                "e.g. occupancy_queries(config); use TPVHead.sample for other queries"
+            )
+        rho_n, phi_n, z_n = config.grid_size
+        self.columns, self.heights = columns.shape[0], z
+        r0, r1, rw0, rw1 = border_taps(columns[:, 0], rho_n)
+        p0, p1, pw0, pw1 = border_taps(columns[:, 1], phi_n)
+        z0, z1, zw0, zw1 = border_taps(heights, z_n)
+        self.z_map = np.zeros((z, z_n))  # (Z, D): the grid's heights from the z pixels
+        np.add.at(self.z_map, (np.arange(z), z0), zw0)
+        np.add.at(self.z_map, (np.arange(z), z1), zw1)
+        rows = np.tile(np.arange(self.columns), 4)
+        # side rows: WD's phi rows, then DH's rho rows; HW rows: rho * P + phi
+        side_cols = np.concatenate([p0, p1, phi_n + r0, phi_n + r1])
+        side_w = np.concatenate([pw0, pw1, rw0, rw1])
+        hw_cols = np.concatenate([r * phi_n + p for r in (r0, r1) for p in (p0, p1)])
+        hw_w = np.concatenate([rw * pw for rw in (rw0, rw1) for pw in (pw0, pw1)])
+        self._side = (rows, side_cols, side_w, (self.columns, phi_n + rho_n))
+        self._hw = (rows, hw_cols, hw_w, (self.columns, rho_n * phi_n))
+        self._cache: dict = {}
+
+    def _matrices(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+        """(S_side, S_hw, z_map) on the device, in the dtype (built once for each)."""
+        key = (device, dtype)
+        if key not in self._cache:
+            self._cache[key] = tuple(
+                t.to(device=device, dtype=dtype)
+                for t in (_sparse(*self._side), _sparse(*self._hw), torch.from_numpy(self.z_map))
+            )
+        return self._cache[key]
+
+    def __call__(self, planes: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        """Planes hw (1, F, R, P), wd (1, F, P, D), dh (1, F, D, R) -> fused features (C * Z, F),
+        the rows in the queries' order. In float32 (float64 for float64 planes) with autocast
+        off, as autocast runs grid_sample."""
+        dtype = torch.float64 if planes[0].dtype == torch.float64 else torch.float32
+        hw, wd, dh = (x.to(dtype) for x in planes)
+        f = hw.shape[1]
+        s_side, s_hw, z_map = self._matrices(hw.device, dtype)
+        with torch.autocast(hw.device.type, enabled=False):
+            wd_z = torch.einsum("fpd,zd->pzf", wd[0], z_map).reshape(-1, self.heights * f)
+            dh_z = torch.einsum("fdr,zd->rzf", dh[0], z_map).reshape(-1, self.heights * f)
+            side = torch.sparse.mm(s_side, torch.cat([wd_z, dh_z]))  # (C, Z * F)
+            per_column = torch.sparse.mm(s_hw, hw[0].permute(1, 2, 0).reshape(-1, f))  # (C, F)
+            fused = side.view(self.columns, self.heights, f) + per_column[:, None]
+        return fused.reshape(-1, f)
+
+
+def _sparse(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape) -> Tensor:
+    """A coalesced COO matrix (repeated entries, the taps clamped at a border, summed)."""
+    index = torch.from_numpy(np.stack([rows, cols]))
+    matrix = torch.sparse_coo_tensor(index, torch.from_numpy(values), shape, check_invariants=True)
+    return matrix.coalesce()
