@@ -160,13 +160,18 @@ def _state(path):
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
 
-def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path):
-    config = get_config("nano-seg")
+@pytest.mark.parametrize(
+    "preset, iters, batch, stop", [("nano-seg", 4, 2, 2), ("nano-occ", 3, 1, 1)]
+)
+def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path, preset, iters, batch, stop):
+    """Both tasks' training paths (occupancy samples its grid by `GridSampling`)."""
+    config = get_config(preset)
     source = open_source("synthetic:3", config)
-    settings = TrainSettings(iters=4, batch=2, warmup_iters=1, seed=0, log_every=100)
+    settings = TrainSettings(iters=iters, batch=batch, warmup_iters=1, seed=0, log_every=100)
     Trainer(config, source, tmp_path / "straight", settings, log=lambda s: None).fit()
-    Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None).fit(stop_after=2)
-    assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)["global_iter"] == 2
+    resumed = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
+    resumed.fit(stop_after=stop)
+    assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)["global_iter"] == stop
     again = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
     again.resume(tmp_path / "resumed" / "last.pt")
     again.fit()
@@ -180,7 +185,8 @@ def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path):
                            a["tpv_aggregator.classifier.weight"])  # fmt: skip
 
 
-def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path):
+@pytest.mark.parametrize("preset, port", [("nano-seg", 29533), ("nano-occ", 29534)])
+def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path, preset, port):
     """torchrun, gloo: 2 ranks x 1 frame average their gradients exactly like 1 process x 2
     frames; float32 all-reduce rounding leaves differences far below 1e-5.
 
@@ -191,16 +197,16 @@ def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     worker = str(TESTS / "ddp_worker.py")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-           "--master-port", "29533", worker, str(tmp_path / "ddp")]  # fmt: skip
+           "--master-port", str(port), worker, str(tmp_path / "ddp"), preset]  # fmt: skip
     subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=600)
     sys.path.insert(0, str(TESTS))
     import ddp_worker
 
     settings = TrainSettings(iters=3, batch=2, warmup_iters=1, seed=0, log_every=100)
+    config = ddp_worker.config(preset)
     single = Trainer(
-        ddp_worker.CONFIG, open_source("synthetic:4", ddp_worker.CONFIG), tmp_path / "one",
-        settings, log=lambda s: None,
-    )  # fmt: skip
+        config, open_source("synthetic:4", config), tmp_path / "one", settings, log=lambda s: None
+    )
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -214,7 +220,7 @@ def test_ddp_with_two_cpu_processes_equals_one_process_with_batch_two(tmp_path):
         torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-4, msg=key)
     # the skipped biases cannot change any output: the model computes the same logits
     ddp_model = load_checkpoint(str(tmp_path / "ddp" / "last.pt"))
-    points = open_source("synthetic:1", ddp_worker.CONFIG, "val")[0].points
+    points = open_source("synthetic:1", config, "val")[0].points
     with torch.no_grad():
         torch.testing.assert_close(ddp_model(points), single.model.eval()(points), atol=1e-4,
                                    rtol=1e-4)  # fmt: skip

@@ -19,8 +19,8 @@ from .swin import Swin, WeightsError, convert_imagenet_swin, load_imagenet_swin
 __all__ = [
     "DEFAULT_QUERY_CHUNK",
     "FPN",
-    "GridSampling",
     "CheckpointError",
+    "GridSampling",
     "PointOcc",
     "Projector",
     "Swin",
