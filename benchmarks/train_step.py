@@ -1,7 +1,8 @@
 """An occupancy training step with the head sampling the grid by grid_sample (the faithful
 `TPVHead.sample`) against the sparse products training runs (`GridSampling`), alternating.
 
-Two timings, each over the same frame, seeded weights, medians of --runs:
+The frame's loss by each form (the same seed for drop path), then two timings, each over the
+same frame, seeded weights, medians of --runs:
 - the sampling alone, forward + backward of the three planes' samples at the whole grid;
 - the whole step: projector, backbone, head and loss, forward + backward.
 
@@ -87,14 +88,17 @@ def main(argv=None) -> int:
         logits = logits.reshape(1, config.num_classes, *config.occ_coarse_size)
         return sum(occupancy_loss_terms(logits, targets["occupancy"][None]).values())
 
-    step_times = alternate(
-        {
-            "grid_sample": faithful_step,
-            "sparse": lambda: loss_model(inputs, point_queries, targets)[0],
-        },
-        args.runs,
-    )
-    report = {"config": config.name, "threads": args.threads, "runs": args.runs}
+    steps = {
+        "grid_sample": faithful_step,
+        "sparse": lambda: loss_model(inputs, point_queries, targets)[0],
+    }
+    losses = {}
+    for name, step in steps.items():  # the same drop-path draws for both
+        torch.manual_seed(0)
+        with torch.no_grad():
+            losses[name] = float(step())
+    step_times = alternate(steps, args.runs)
+    report = {"config": config.name, "threads": args.threads, "runs": args.runs, "loss": losses}
     for stage, times in (("sampling", sample_times), ("step", step_times)):
         medians = {name: float(np.median(t)) for name, t in times.items()}
         report[stage] = {
@@ -105,6 +109,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     else:
+        print(f"loss      grid_sample {losses['grid_sample']:.6f}, sparse {losses['sparse']:.6f}")
         for stage in ("sampling", "step"):
             r = report[stage]
             print(
