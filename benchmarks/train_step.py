@@ -21,7 +21,7 @@ import torch
 
 from pointocc.data.sources import open_source
 from pointocc.losses import occupancy_loss_terms
-from pointocc.model import GridSampling, PointOcc
+from pointocc.model import PointOcc
 from pointocc.train import LossModel, frame_tensors
 from pointocc_runtime.config import PLANES, get_config
 from pointocc_runtime.preprocess import occupancy_queries
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     model = PointOcc(config).train()
     loss_model = LossModel(model)
     queries = torch.from_numpy(occupancy_queries(config))
-    sampling = GridSampling(config, occupancy_queries(config))
+    sampling = loss_model.occ_sampling  # what training runs
 
     gen = torch.Generator().manual_seed(0)
     planes = [

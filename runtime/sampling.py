@@ -96,22 +96,23 @@ def point_tables(queries: np.ndarray, config: PointOccConfig) -> dict[str, np.nd
     return out
 
 
-def sample_taps(q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Border bilinear sampling alone along an axis of length n: int64 [Q, 2], float32 [Q, 2]."""
+def sample_taps(q: np.ndarray, n: int, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Border bilinear sampling alone along an axis of length n: int64 [Q, 2], weights [Q, 2]
+    (computed in float64, returned in `dtype`)."""
     x = np.clip(np.asarray(q, np.float64) - 0.5, 0.0, n - 1)
     u0 = np.floor(x).astype(np.int64)
     frac = x - u0
     index = np.stack([u0, np.minimum(u0 + 1, n - 1)], 1)
-    return index, np.stack([1.0 - frac, frac], 1).astype(np.float32)
+    return index, np.stack([1.0 - frac, frac], 1).astype(dtype)
 
 
-def dense(index: np.ndarray, weight: np.ndarray, width: int) -> np.ndarray:
-    """Taps (Q, T) as a dense float32 matrix (Q, width)."""
+def dense(index: np.ndarray, weight: np.ndarray, width: int, dtype=np.float32) -> np.ndarray:
+    """Taps (Q, T) as a dense matrix (Q, width), summed in float64, returned in `dtype`."""
     out = np.zeros((len(index), width), np.float64)
     np.add.at(
         out, (np.repeat(np.arange(len(index)), index.shape[1]), index.ravel()), weight.ravel()
     )
-    return out.astype(np.float32)
+    return out.astype(dtype)
 
 
 def upsample_matrix(n: int) -> np.ndarray:
@@ -275,14 +276,23 @@ def row_bounds(config: PointOccConfig, chunk: int) -> tuple[int, int]:
     return tuple(-(-m // ROW_ALIGN) * ROW_ALIGN for m in most)
 
 
+def grid_columns(queries: np.ndarray, heights: int) -> tuple[np.ndarray, np.ndarray]:
+    """A query grid (C * Z, 3) in C order (column slowest) -> its columns' (rho, phi) (C, 2)
+    and its heights' z (Z,), checking that it is separable (rho, phi per column, z per height),
+    as the occupancy grid is."""
+    q = np.asarray(queries).reshape(-1, heights, 3)  # (C, Z, 3)
+    col, height = q[:, 0, :2], q[0, :, 2]
+    if not (np.all(q[:, :, :2] == col[:, None]) and np.all(q[:, :, 2] == height)):
+        raise ValueError(
+            "the queries are not a separable grid (rho, phi per column, z per height), as "
+            "occupancy_queries(config) is; sample other queries one by one"
+        )
+    return col, height
+
+
 def grid_tables(config: PointOccConfig) -> GridTables:
     """The occupancy grid's tables; checks that the grid is separable as assumed."""
-    nx, ny, nz = config.occ_coarse_size
-    q = occupancy_queries(config).reshape(nx * ny, nz, 3)
-    col, height = q[:, 0, :2], q[0, :, 2]  # (X*Y, 2) rho, phi; (Z,) z
-    if not (np.array_equal(q[:, :, :2], np.broadcast_to(col[:, None], q[:, :, :2].shape))
-            and np.array_equal(q[:, :, 2], np.broadcast_to(height, q[:, :, 2].shape))):  # fmt: skip
-        raise ValueError("occupancy queries are not separable into columns and heights")
+    col, height = grid_columns(occupancy_queries(config), config.occ_coarse_size[2])
     n_rho, n_phi, n_z = config.grid_size
     hw_index, hw_weight = plane_taps(col[:, 0], col[:, 1], n_rho, n_phi)
     phi_index, phi_weight = sample_taps(col[:, 1], n_phi)
@@ -305,6 +315,7 @@ __all__ = [
     "compact_groups",
     "dense",
     "grid_chunks",
+    "grid_columns",
     "grid_tables",
     "local_rows",
     "plane_taps",

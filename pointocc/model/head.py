@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANE_AXES, PLANES, PointOccConfig
+from pointocc_runtime.sampling import dense, grid_columns, sample_taps
 
 
 def upsample_tpv(
@@ -85,20 +86,6 @@ class TPVHead(nn.Module):
         return self.decode(self.sample((hw, wd, dh), queries))
 
 
-def border_taps(q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """grid_sample's two linear taps along an axis of n pixels (bilinear, border padding,
-    align_corners=False) for continuous cell coordinates q (K,): pixel i sits at i + 0.5.
-
-    Returns:
-        (i0, i1, w0, w1): int64 (K,) pixel indices and float64 (K,) weights summing to 1.
-    """
-    x = np.clip(np.asarray(q, np.float64) - 0.5, 0.0, n - 1)
-    i0 = np.floor(x).astype(np.int64)
-    i1 = np.minimum(i0 + 1, n - 1)
-    w1 = x - i0
-    return i0, i1, 1.0 - w1, w1
-
-
 class GridSampling:
     """`TPVHead.sample` at a fixed query grid whose (rho, phi) depend on the column and z on the
     height only (the occupancy grid, `occupancy_queries`), as two sparse products per frame.
@@ -119,31 +106,19 @@ class GridSampling:
     """
 
     def __init__(self, config: PointOccConfig, queries: np.ndarray):
-        """queries: float32 (C * Z, 3) (rho, phi, z) cell coordinates, C order (column slowest)."""
-        z = config.occ_coarse_size[2]
-        q = np.asarray(queries).reshape(-1, z, 3)  # (C, Z, 3)
-        columns, heights = q[:, 0, :2], q[0, :, 2]  # (C, 2), (Z,)
-        if not (np.all(q[:, :, :2] == columns[:, None]) and np.all(q[:, :, 2] == heights)):
-            raise ValueError(
-                "GridSampling needs a separable grid (rho, phi per column, z per height), "
-                "e.g. occupancy_queries(config); use TPVHead.sample for other queries"
-            )
+        """queries: float32 (C * Z, 3) (rho, phi, z) cell coordinates, C order (column slowest);
+        refused unless separable (`grid_columns`)."""
+        columns, heights = grid_columns(queries, config.occ_coarse_size[2])  # (C, 2), (Z,)
         rho_n, phi_n, z_n = config.grid_size
-        self.columns, self.heights = columns.shape[0], z
-        r0, r1, rw0, rw1 = border_taps(columns[:, 0], rho_n)
-        p0, p1, pw0, pw1 = border_taps(columns[:, 1], phi_n)
-        z0, z1, zw0, zw1 = border_taps(heights, z_n)
-        self.z_map = np.zeros((z, z_n))  # (Z, D): the grid's heights from the z pixels
-        np.add.at(self.z_map, (np.arange(z), z0), zw0)
-        np.add.at(self.z_map, (np.arange(z), z1), zw1)
-        rows = np.tile(np.arange(self.columns), 4)
+        self.columns, self.heights = len(columns), len(heights)
+        rho, rho_w = sample_taps(columns[:, 0], rho_n, np.float64)  # (C, 2) each
+        phi, phi_w = sample_taps(columns[:, 1], phi_n, np.float64)
+        self.z_map = dense(*sample_taps(heights, z_n, np.float64), z_n, np.float64)  # (Z, D)
         # side rows: WD's phi rows, then DH's rho rows; HW rows: rho * P + phi
-        side_cols = np.concatenate([p0, p1, phi_n + r0, phi_n + r1])
-        side_w = np.concatenate([pw0, pw1, rw0, rw1])
-        hw_cols = np.concatenate([r * phi_n + p for r in (r0, r1) for p in (p0, p1)])
-        hw_w = np.concatenate([rw * pw for rw in (rw0, rw1) for pw in (pw0, pw1)])
-        self._side = (rows, side_cols, side_w, (self.columns, phi_n + rho_n))
-        self._hw = (rows, hw_cols, hw_w, (self.columns, rho_n * phi_n))
+        side = np.concatenate([phi, phi_n + rho], 1), np.concatenate([phi_w, rho_w], 1)
+        hw = rho[:, :, None] * phi_n + phi[:, None, :], rho_w[:, :, None] * phi_w[:, None, :]
+        self._side = (*side, phi_n + rho_n)  # (C, 4) taps each
+        self._hw = (hw[0].reshape(-1, 4), hw[1].reshape(-1, 4), rho_n * phi_n)
         self._cache: dict = {}
 
     def _matrices(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
@@ -173,8 +148,13 @@ class GridSampling:
         return fused.reshape(-1, f)
 
 
-def _sparse(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape) -> Tensor:
-    """A coalesced COO matrix (repeated entries, the taps clamped at a border, summed)."""
-    index = torch.from_numpy(np.stack([rows, cols]))
-    matrix = torch.sparse_coo_tensor(index, torch.from_numpy(values), shape, check_invariants=True)
+def _sparse(index: np.ndarray, weight: np.ndarray, width: int) -> Tensor:
+    """Taps (C, T) as a coalesced COO matrix (C, width) (repeated entries, the taps clamped at
+    a border, summed)."""
+    rows = np.repeat(np.arange(len(index)), index.shape[1])
+    at = torch.from_numpy(np.stack([rows, index.ravel()]))
+    shape = (len(index), width)
+    matrix = torch.sparse_coo_tensor(
+        at, torch.from_numpy(weight.ravel()), shape, check_invariants=True
+    )
     return matrix.coalesce()
