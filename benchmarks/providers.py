@@ -6,12 +6,12 @@ The measurement `pointocc tune` decides on (`pointocc_runtime.tune.measure`), fo
 placements and without choosing or writing anything: every graph gets the inputs of one real
 frame (the CPU pipeline's own intermediate results); the placements (onnxruntime's CPU provider
 fp32, OpenVINO fp32, OpenVINO bf16, or whatever `--placements` names), each in the form of the
-graph it runs in a pipeline (`FORM`: the heads' one-Softplus form on OpenVINO), run it alternately
-in one process, so they see the same machine state. The point head is timed on one full chunk and
-scaled to the frame's number of calls, the grid head on all of a frame's calls. Reports the
-median ms per frame, the ratio to the first placement and the largest difference from its output
-(of the first call) relative to its largest value. This is the measurement behind
-`pointocc_runtime.providers.PREFERRED`.
+graph it runs in a pipeline (`FORM`: the heads' one-Softplus form on OpenVINO), run it
+alternately, so they see the same machine state, one session open at a time. The point head is
+timed on one full chunk and scaled to the frame's number of calls, the grid head on all of a
+frame's calls. Reports the median ms per frame, the ratio to the first placement and the
+largest difference from its output (of the first call) relative to its largest value. This is
+the measurement behind `pointocc_runtime.providers.PREFERRED`.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from pointocc_runtime import Pipeline, read_points
+from pointocc_runtime import read_points
 from pointocc_runtime.providers import Placement, ProviderError, check_available
 from pointocc_runtime.tune import measure
 
@@ -47,8 +47,8 @@ def main() -> int:
             print(f"skipping {item}: {err}")
             continue
         placements.append(placement)
-    pipeline = Pipeline.from_dir(args.model, threads=args.threads)
-    graphs = measure(pipeline, read_points(args.points), placements, runs=args.runs)
+    points = read_points(args.points)
+    graphs, _ = measure(args.model, points, placements, runs=args.runs, threads=args.threads)
     doc = {"model": args.model, "points": args.points, "runs": args.runs, "graphs": graphs}
     if args.json:
         print(json.dumps(doc, indent=2))

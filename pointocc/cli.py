@@ -335,7 +335,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         args.model, _load_points(args), providers=providers, runs=args.runs,
         threads=args.threads, max_extra_mb=None if budget < 0 else budget,
         memory=not args.no_memory, out=args.out, source=args.points or "generated",
-        log=lambda line: print(line, file=sys.stderr),
+        log=lambda line: print(line, file=sys.stderr), point_chunk=args.point_chunk,
     )  # fmt: skip
     print(json.dumps(doc, indent=2) if args.json else format_tune(doc))
     print(f"wrote {args.out or Path(args.model) / PLACEMENT_FILE}", file=sys.stderr)
@@ -649,6 +649,11 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--runs", type=int, default=5, help="timed runs of each graph (default 5)")
     p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
+    p.add_argument(
+        "--point-chunk", type=point_chunk_arg, default=None, metavar="N",
+        help="measure the split projector's graphs over chunks of N points, as infer's option "
+        "runs them (default: they are measured where the sweep has more than 524288 points)",
+    )  # fmt: skip
     p.add_argument(
         "--max-extra-mb", type=float, default=None, metavar="MB",
         help="refuse a placement whose frame takes more than this above the cpu provider's "

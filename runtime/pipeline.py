@@ -45,6 +45,33 @@ ARENA = {
 }
 
 
+def check_point_chunk(point_chunk, model: ModelDir) -> int | None:
+    """None (split above SPLIT_ABOVE points), 0 (never) or a chunk of at least 2 points, which
+    needs the model directory's split graphs; anything else is refused with what was found."""
+    whole_number = isinstance(point_chunk, int) and not isinstance(point_chunk, bool)
+    if point_chunk is not None and (not whole_number or point_chunk < 0 or point_chunk == 1):
+        raise ValueError(
+            "point_chunk must be None (split above SPLIT_ABOVE points), 0 (never split) or "
+            f"at least 2 points, got {point_chunk!r}"
+        )
+    if point_chunk and not model.split:
+        raise ModelDirError(
+            f"{model.path} has no split projector (exported by an earlier version), so "
+            "point_chunk cannot be used; re-export the model"
+        )
+    return point_chunk
+
+
+def split_chunk(point_chunk: int | None, model: ModelDir, points: int) -> int | None:
+    """Points per chunk of the split projector for a sweep of `points` under `point_chunk`
+    (`check_point_chunk`), or None: whole."""
+    if point_chunk is not None:
+        return point_chunk or None
+    if points > SPLIT_ABOVE and model.split:
+        return POINT_CHUNK
+    return None
+
+
 def check_threads(threads) -> int | None:
     """None (one per core) or a positive int; anything else is refused with what was found."""
     if threads is None:
@@ -160,18 +187,7 @@ class Pipeline:
             sweeps of more than SPLIT_ABOVE points in chunks of POINT_CHUNK where the directory
             has the split graphs, smaller ones whole.
         """
-        whole_number = isinstance(point_chunk, int) and not isinstance(point_chunk, bool)
-        if point_chunk is not None and (not whole_number or point_chunk < 0 or point_chunk == 1):
-            raise ValueError(
-                "point_chunk must be None (split above SPLIT_ABOVE points), 0 (never split) or "
-                f"at least 2 points, got {point_chunk!r}"
-            )
-        if point_chunk and not model.split:
-            raise ModelDirError(
-                f"{model.path} has no split projector (exported by an earlier version), so "
-                "point_chunk cannot be used; re-export the model"
-            )
-        self.point_chunk = point_chunk
+        self.point_chunk = check_point_chunk(point_chunk, model)
         self.model = model
         self.threads = check_threads(threads)
         self.config: PointOccConfig = model.config
@@ -282,11 +298,7 @@ class Pipeline:
 
     def split_chunk(self, points: int) -> int | None:
         """Points per chunk of the split projector for a sweep of `points`, or None: whole."""
-        if self.point_chunk is not None:
-            return self.point_chunk or None
-        if points > SPLIT_ABOVE and self.model.split:
-            return POINT_CHUNK
-        return None
+        return split_chunk(self.point_chunk, self.model, points)
 
     def project(self, prepared: PreparedPoints) -> list[np.ndarray]:
         """The projector's planes [hw, wd, dh], whole or split (`split_chunk`)."""

@@ -7,8 +7,10 @@ fastest that keeps its bounds chosen, written next to the model as placement.jso
 `PREFERRED` (`providers`) is one table measured on one machine; which provider wins a graph
 depends on the CPU, its matrix units, the provider's version and the model. `measure` runs every
 graph of one real frame (the CPU pipeline's own intermediate results) on every candidate
-placement, alternately in one process so they see the same machine state, and records its median
-time and its largest difference from the CPU provider. `choose` ranks, per run precision, the
+placement, alternately so they see the same machine state, and records its median time and its
+largest difference from the CPU provider. It holds one session at a time, in a child process per
+graph, so tuning needs no more memory than the heaviest graph on its heaviest candidate: less
+than the frame itself. `choose` ranks, per run precision, the
 combinations of per-graph candidates by their frame time, each graph's candidate being:
 
 - exact where it runs fp32: max_rel against the CPU provider <= `EXACT_MAX_REL` (reduced
@@ -58,6 +60,7 @@ from .providers import (
     graph_forms,
     versions,
 )
+from .session import GraphSession
 
 PLACEMENT_FILE = "placement.json"
 FORMAT = "pointocc-placement"
@@ -85,20 +88,32 @@ TUNED = "tuned"
 MAX_TRIES = 4
 #: Frames the memory measurement runs: from the second on, a stream's steady state.
 MEMORY_FRAMES = 2
-#: The child process that measures memory.
-PIPELINE_PROBE = "import sys; import pointocc_runtime.tune as t; t._pipeline_probe(*sys.argv[1:])"
 
 
 def frame_feeds(pipeline: Any, points: np.ndarray) -> dict[str, tuple[list[dict], int]]:
     """{graph: (the feeds of the calls timed, how many times they repeat per frame)} from one CPU
-    run of the frame: every call of the grid head (their side rows differ), one call of the point
-    head (its calls differ only in their queries)."""
+    run of the frame, of the graphs it runs: the projector, or every call of the split
+    projector's graphs where the pipeline splits this sweep (`Pipeline.split_chunk`); every call
+    of the grid head (their side rows differ), one call of the point head (its calls differ only
+    in their queries)."""
     from .pipeline import projector_feed
     from .sampling import point_tables
+    from .split import split_planes
 
     prepared = pipeline.prepare(points)
-    feeds = {"projector": ([projector_feed(prepared)], 1)}
-    planes = pipeline.sessions["projector"].run(feeds["projector"][0][0])
+    chunk = pipeline.split_chunk(prepared.num_points)
+    if chunk is None:
+        feeds = {"projector": ([projector_feed(prepared)], 1)}
+        planes = pipeline.sessions["projector"].run(feeds["projector"][0][0])
+    else:
+        recorded: dict[str, list[dict]] = {}
+
+        def record(graph: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+            recorded.setdefault(graph, []).append(feed)
+            return pipeline.run_graph(graph, feed)
+
+        planes = split_planes(record, prepared, pipeline.config, chunk)
+        feeds = {graph: (calls, 1) for graph, calls in recorded.items()}
     feeds["backbone"] = ([dict(zip(PLANES, planes))], 1)
     backbone = pipeline.sessions["backbone"]
     tpv = dict(zip(backbone.contract.output_names, backbone.run(feeds["backbone"][0][0])))
@@ -149,54 +164,139 @@ def _name(p: Placement) -> str:
 
 
 def measure(
-    pipeline: Any, points: np.ndarray, placements: list[Placement], runs: int = 5
-) -> dict[str, dict[str, dict]]:
-    """{graph: {"provider:precision": {median_ms, speedup, max_rel, form}}} for one frame;
-    `placements[0]` is the reference (the CPU provider) and `pipeline` a CPU pipeline of the
-    model (its sessions are closed here: each candidate opens its own)."""
-    from .pipeline import ARENA
-    from .session import GraphSession
+    model_dir: str | Path,
+    points: np.ndarray,
+    placements: list[Placement],
+    runs: int = 5,
+    threads: int | None = None,
+    log: Any = None,
+    point_chunk: int | None = None,
+) -> tuple[dict[str, dict[str, dict]], dict[str, float | None]]:
+    """({graph: {"provider:precision": {median_ms, speedup, max_rel, form}}} for one frame,
+    {"feeds" and each graph: the peak MB of the process that measured it}); `placements[0]` is
+    the reference (the CPU provider).
 
-    model: ModelDir = pipeline.model
-    feeds = frame_feeds(pipeline, points)
-    pipeline.sessions.clear()
-    doc: dict[str, dict[str, dict]] = {}
-    for graph, (calls, repeat) in feeds.items():
-        contract = model.contracts[graph]
-        forms = {_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
-        sessions = {
-            _name(p): GraphSession(
-                model.graph_path(graph, forms[_name(p)]), contract, pipeline.threads, p,
-                ARENA[graph],
-            )
-            for p in placements
-        }  # fmt: skip
-        first = {k: [s.run(f) for f in calls][0] for k, s in sessions.items()}  # and warm-up
-        times: dict[str, list[float]] = {k: [] for k in sessions}
-        for _ in range(runs):  # alternately, so that each sees the same machine state
-            for k, s in sessions.items():
-                t0 = time.perf_counter()
-                for f in calls:
-                    s.run(f)
-                times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
-        del sessions
-        ref = _name(placements[0])
-        row = {}
+    One child process runs the frame through the CPU pipeline and saves each graph's calls;
+    then a child per graph times its candidates (`time_graph`, one session open at a time). So
+    no process holds more than one graph's calls and one session, and nothing one graph's
+    sessions leave allocated is carried into the next's. `log`, if
+    given, is called with a line as each graph starts; `point_chunk` is the pipeline's (None:
+    split above `SPLIT_ABOVE` points)."""
+    say = log or (lambda line: None)
+    names = json.dumps([_name(p) for p in placements])
+    with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
+        cloud = Path(tmp) / "points.npy"
+        np.save(cloud, points)
+        args = [str(model_dir), str(cloud), tmp, str(threads or 0), json.dumps(point_chunk)]
+        feeds = _child("_feeds_probe", args, "the frame's graph inputs")
+        peaks: dict[str, float | None] = {"feeds": feeds["peak_mb"]}
+        doc: dict[str, dict[str, dict]] = {}
+        for graph, repeat in feeds["repeat"].items():
+            say(f"  {graph} ...")
+            calls = str(Path(tmp) / f"{graph}.npz")
+            args = [str(model_dir), graph, calls, names, str(runs), str(threads or 0), str(repeat)]
+            timed = _child("_graph_probe", args, f"the {graph} graph")
+            doc[graph], peaks[graph] = timed["row"], timed["peak_mb"]
+    return doc, peaks
+
+
+def time_graph(
+    model: ModelDir,
+    graph: str,
+    calls: list[dict[str, np.ndarray]],
+    placements: list[Placement],
+    runs: int,
+    threads: int | None,
+    repeat: int = 1,
+) -> dict[str, dict]:
+    """{"provider:precision": {median_ms, speedup, max_rel, form}} of `graph` run on `calls`
+    (`repeat` times per frame) by each placement, `placements[0]` the reference.
+
+    Each of the `runs` rounds opens every candidate in turn, runs the calls once to warm it
+    (its arenas and pools allocated), times a second pass and closes it: the candidates
+    alternate, so they see the same machine state, and only one session is open at a time, so
+    measuring takes no more memory than the heaviest candidate alone. The first round compares
+    each candidate's outputs of the first call with the reference's."""
+    from .pipeline import ARENA
+
+    forms = {_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
+    times: dict[str, list[float]] = {_name(p): [] for p in placements}
+    rel: dict[str, float] = {}
+    ref: list[np.ndarray] | None = None
+    for _ in range(runs):
         for p in placements:
             k = _name(p)
-            rel = max(
-                float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-30))
-                for a, b in zip(first[k], first[ref])
-            )
-            row[k] = {"median_ms": statistics.median(times[k]), "max_rel": rel, "form": forms[k]}
-        for k in row:
-            row[k]["speedup"] = row[ref]["median_ms"] / row[k]["median_ms"]
-        doc[graph] = row
-    return doc
+            path = model.graph_path(graph, forms[k])
+            session = GraphSession(path, model.contracts[graph], threads, p, ARENA[graph])
+            first = [session.run(f) for f in calls][0]  # the warm-up pass
+            if k not in rel:
+                # a copy: onnxruntime's outputs can hold the session's memory arena
+                ref = [a.copy() for a in first] if ref is None else ref
+                rel[k] = max(
+                    float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-30))
+                    for a, b in zip(first, ref)
+                )
+            del first
+            t0 = time.perf_counter()
+            for f in calls:
+                session.run(f)
+            times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
+            del session
+    row = {
+        k: {"median_ms": statistics.median(t), "max_rel": rel[k], "form": forms[k]}
+        for k, t in times.items()
+    }
+    for k in row:
+        row[k]["speedup"] = row[_name(placements[0])]["median_ms"] / row[k]["median_ms"]
+    return row
 
 
-def _child(code: str, args: list[str], what: str) -> Any:
-    """Run `code` in a fresh interpreter with `args`; its last line of output, as JSON."""
+def _save_calls(path: Path, calls: list[dict[str, np.ndarray]]) -> None:
+    np.savez(path, **{f"{i}/{name}": v for i, call in enumerate(calls) for name, v in call.items()})
+
+
+def _load_calls(path: str | Path) -> list[dict[str, np.ndarray]]:
+    calls: dict[int, dict[str, np.ndarray]] = {}
+    with np.load(path) as saved:
+        for key in saved.files:
+            i, name = key.split("/", 1)
+            calls.setdefault(int(i), {})[name] = saved[key]
+    return [calls[i] for i in sorted(calls)]
+
+
+def _feeds_probe(model_dir: str, points: str, folder: str, threads: str, point_chunk: str) -> None:
+    """A child of `measure`: saves each graph's calls of the frame to FOLDER/GRAPH.npz; prints
+    {"repeat": {graph: calls per frame}, "peak_mb"}."""
+    from .pipeline import Pipeline
+
+    pipeline = Pipeline.from_dir(
+        model_dir, int(threads) or None, verify=False, point_chunk=json.loads(point_chunk)
+    )
+    feeds = frame_feeds(pipeline, np.load(points))
+    for graph, (calls, _) in feeds.items():
+        _save_calls(Path(folder) / f"{graph}.npz", calls)
+    repeat = {graph: r for graph, (_, r) in feeds.items()}
+    print(json.dumps({"repeat": repeat, "peak_mb": _memory_mb("VmHWM")}))
+
+
+def _graph_probe(
+    model_dir: str, graph: str, calls: str, names: str, runs: str, threads: str, repeat: str
+) -> None:
+    """A child of `measure`: prints {"row": `time_graph`'s, "peak_mb"}."""
+    from .model_dir import read_model_dir
+
+    placements = [Placement(*k.split(":")) for k in json.loads(names)]
+    model = read_model_dir(model_dir, verify=False)
+    row = time_graph(
+        model, graph, _load_calls(calls), placements, int(runs), int(threads) or None, int(repeat)
+    )
+    print(json.dumps({"row": row, "peak_mb": _memory_mb("VmHWM")}))
+
+
+def _child(probe: str, args: list[str], what: str) -> Any:
+    """Run this module's function `probe` in a fresh interpreter with `args`; the last line of
+    its output, as JSON."""
+    code = f"import sys; import pointocc_runtime.tune as t; t.{probe}(*sys.argv[1:])"
     child = subprocess.run(
         [sys.executable, "-c", code, *args], capture_output=True, text=True, check=False
     )
@@ -208,7 +308,11 @@ def _child(code: str, args: list[str], what: str) -> Any:
 
 
 def pipeline_memory_mb(
-    model_dir: Path, points: np.ndarray, spec: dict[str, str], threads: int | None
+    model_dir: Path,
+    points: np.ndarray,
+    spec: dict[str, str],
+    threads: int | None,
+    point_chunk: int | None = None,
 ) -> float | None:
     """Peak resident memory (MB) of a fresh process that runs the frame `MEMORY_FRAMES` times
     through the whole pipeline placed by `spec` ({graph: "provider:precision"}); None where the
@@ -217,7 +321,7 @@ def pipeline_memory_mb(
         cloud = Path(tmp) / "points.npy"
         np.save(cloud, points)
         args = [str(model_dir), json.dumps(spec), str(cloud), str(threads or 0)]
-        return _child(PIPELINE_PROBE, args, "the pipeline's memory")
+        return _child("_pipeline_probe", [*args, json.dumps(point_chunk)], "the pipeline's memory")
 
 
 def _memory_mb(field: str) -> float | None:
@@ -233,11 +337,14 @@ def _memory_mb(field: str) -> float | None:
     return None
 
 
-def _pipeline_probe(model_dir: str, spec: str, points: str, threads: str) -> None:
+def _pipeline_probe(model_dir: str, spec: str, points: str, threads: str, point_chunk: str) -> None:
     """The child process of `pipeline_memory_mb`: prints its peak in MB."""
     from .pipeline import Pipeline
 
-    pipeline = Pipeline.from_dir(model_dir, int(threads) or None, json.loads(spec), verify=False)
+    pipeline = Pipeline.from_dir(
+        model_dir, int(threads) or None, json.loads(spec), verify=False,
+        point_chunk=json.loads(point_chunk),
+    )  # fmt: skip
     cloud = np.load(points)
     for _ in range(MEMORY_FRAMES):
         _ = pipeline.occupancy(cloud) if pipeline.config.task == "occ" else pipeline.segment(cloud)
@@ -312,19 +419,22 @@ def tune(
     out: str | Path | None = None,
     source: str = "",
     log: Any = None,
+    point_chunk: int | None = None,
 ) -> dict:
     """Measure, choose a placement for every precision the candidates run (`settle`), and write
     the file (default DIR/placement.json; written whole or not at all). Returns its document."""
-    from .pipeline import Pipeline
+    from .model_dir import read_model_dir
+    from .pipeline import check_point_chunk, check_threads, split_chunk
 
     say = log or (lambda line: None)
-    pipeline = Pipeline.from_dir(model_dir, threads=threads)
-    path = Path(out) if out is not None else pipeline.model.path / PLACEMENT_FILE
+    model, threads = read_model_dir(model_dir), check_threads(threads)
+    point_chunk = check_point_chunk(point_chunk, model)
+    path = Path(out) if out is not None else model.path / PLACEMENT_FILE
     if not path.parent.is_dir():  # before minutes of measuring, not after
         raise FileNotFoundError(f"cannot write {path}: there is no folder {path.parent}")
     placements, skipped = candidates(providers)
     say(f"timing {', '.join(map(_name, placements))} on every graph ...")
-    measured = measure(pipeline, points, placements, runs=runs)
+    measured, measure_mb = measure(model.path, points, placements, runs, threads, say, point_chunk)
     precisions = sorted({p.precision for p in placements}, key=lambda p: p != "fp32")
     peaks: dict[str, float | None] = {}  # {placement as JSON: its frame's peak}
 
@@ -332,7 +442,7 @@ def tune(
         key = json.dumps(spec, sort_keys=True)
         if memory and key not in peaks:
             say(f"the frame's memory with {spec} ...")
-            peaks[key] = pipeline_memory_mb(pipeline.model.path, points, spec, pipeline.threads)
+            peaks[key] = pipeline_memory_mb(model.path, points, spec, threads, point_chunk)
         return peaks.get(key)
 
     ref_mb = frame_mb(dict.fromkeys(measured, "cpu:fp32"))
@@ -344,13 +454,14 @@ def tune(
     doc = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "manifest_sha256": sha256_file(pipeline.model.path / MANIFEST),
+        "manifest_sha256": sha256_file(model.path / MANIFEST),
         "machine": _machine(placements),
         "measured_on": {
             "points": source,
             "count": int(len(points)),
             "runs": runs,
-            "threads": pipeline.threads,
+            "threads": threads,
+            "point_chunk": split_chunk(point_chunk, model, len(points)),
         },
         "bounds": {
             "exact_max_rel": EXACT_MAX_REL,
@@ -360,6 +471,7 @@ def tune(
         },
         "skipped": skipped,
         "graphs": measured,
+        "measure_peak_mb": measure_mb,
         "cpu_peak_mb": ref_mb,
         "frames": frames,
         "placements": chosen,
@@ -374,23 +486,26 @@ def format_tune(doc: dict) -> str:
     """The measurement and the choices as a table."""
     graphs = doc["graphs"]
     keys = list(next(iter(graphs.values())))
+    w = max(10, *(len(g) + 1 for g in graphs))  # the graph column: point_features is the longest
     lines = [
         f"{doc['machine']['cpu']}, {doc['measured_on']['count']:,} points, median of "
         f"{doc['measured_on']['runs']} runs (ms, speed-up over cpu, max_rel against cpu)",
-        f"{'graph':<10}" + "".join(f"{k:>28}" for k in keys),
+        f"{'graph':<{w}}" + "".join(f"{k:>28}" for k in keys),
     ]
     for graph, row in graphs.items():
         cells = [
             f"{row[k]['median_ms']:9.1f} {row[k]['speedup']:5.2f}x {row[k]['max_rel']:7.1e}"
             for k in keys
         ]
-        lines.append(f"{graph:<10}" + "".join(f"{c:>28}" for c in cells))
+        lines.append(f"{graph:<{w}}" + "".join(f"{c:>28}" for c in cells))
     for name, why in doc["skipped"].items():
         lines.append(f"not measured: {name}: {why}")
 
     def mb(value: float | None) -> str:
         return "-" if value is None else f"{value:.0f} MB"
 
+    measuring = ", ".join(f"{k} {mb(v)}" for k, v in doc["measure_peak_mb"].items())
+    lines.append(f"peak memory of the processes that measured them: {measuring}")
     lines.append(f"the frame's peak memory with cpu everywhere: {mb(doc['cpu_peak_mb'])}")
     for prec, chosen in doc["placements"].items():
         frame = doc["frames"][prec]
@@ -399,7 +514,7 @@ def format_tune(doc: dict) -> str:
             others = "; ".join(
                 f"{k} {v}" for k, v in doc["why"][prec][graph].items() if k != placement
             )
-            lines.append(f"  {graph:<10} {placement:<16} ({others})")
+            lines.append(f"  {graph:<{w}} {placement:<16} ({others})")
         for r in frame["refused"]:
             lines.append(f"  over the memory bound: {r['placement']}, {mb(r['peak_mb'])}")
     return "\n".join(lines)

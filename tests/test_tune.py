@@ -10,16 +10,21 @@ import numpy as np
 import pytest
 
 from pointocc.cli import main as cli
+from pointocc_runtime.contract import SPLIT_GRAPHS
+from pointocc_runtime.model_dir import read_model_dir
 from pointocc_runtime.pipeline import Pipeline
-from pointocc_runtime.providers import ProviderError
+from pointocc_runtime.providers import Placement, ProviderError
 from pointocc_runtime.synthetic import toy_sweep
 from pointocc_runtime.tune import (
     EXACT_MAX_REL,
     MAX_TRIES,
     MIN_GAIN,
+    _load_calls,
+    _save_calls,
     choose,
     load_tuned,
     settle,
+    time_graph,
     tune,
 )
 
@@ -89,6 +94,54 @@ def test_settle_measures_the_fastest_frames_until_one_keeps_the_memory_bound():
     assert spec == CPU and mb == 2400 and len(refused) == len(asked) == MAX_TRIES
 
 
+def test_time_graph_alternates_its_candidates_with_one_session_open_at_a_time(
+    exported, monkeypatch, tmp_path
+):
+    """The order in which `time_graph` opens and closes sessions, and what it computes from
+    their outputs; the sessions are stand-ins that scale their input by a factor per
+    candidate, so every provider can be named on a machine that runs only the CPU one."""
+    import pointocc_runtime.tune as tune_module
+
+    model = read_model_dir(exported("nano-seg")[0])
+    scale = {"cpu:fp32": 1.0, "openvino:fp32": 1 + 3e-6, "openvino:bf16": 1 + 1e-2}
+    events, live = [], []
+
+    class Stand:
+        def __init__(self, path, contract, threads, placement, arena):
+            self.name = f"{placement.provider}:{placement.precision}"
+            live.append(self.name)
+            events.append(("open", self.name, len(live)))
+
+        def run(self, feed):
+            return [feed["x"] * scale[self.name]]
+
+        def __del__(self):
+            live.remove(self.name)
+
+    monkeypatch.setattr(tune_module, "GraphSession", Stand)
+    placements = [Placement(*k.split(":")) for k in scale]
+    calls = [{"x": np.array([1.0, -4.0, 2.0])}, {"x": np.array([3.0])}]
+    row = time_graph(model, "backbone", calls, placements, runs=3, threads=1, repeat=2)
+    assert events == [("open", k, 1) for _ in range(3) for k in scale]  # one at a time, in turn
+    assert live == []  # every session closed
+    assert row["cpu:fp32"]["max_rel"] == 0 and row["cpu:fp32"]["speedup"] == 1
+    assert row["openvino:fp32"]["max_rel"] == pytest.approx(3e-6, rel=1e-6)
+    assert row["openvino:bf16"]["max_rel"] == pytest.approx(1e-2, rel=1e-6)
+    assert all(m["median_ms"] > 0 and m["form"] is None for m in row.values())
+
+    # the calls reach the child that times them as they were: dtypes, shapes, order
+    saved = [
+        {"a": np.arange(6, dtype=np.int64).reshape(2, 3), "b": np.float32([0.5])},
+        {"a": np.zeros((0, 3), np.int64), "b": np.float32([-1.0, 2.0])},
+    ]
+    _save_calls(tmp_path / "calls.npz", saved)
+    back = _load_calls(tmp_path / "calls.npz")
+    assert [sorted(c) for c in back] == [["a", "b"], ["a", "b"]]
+    for got, want in zip(back, saved):
+        for k in want:
+            assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k])
+
+
 @pytest.fixture(scope="module")
 def tuned(exported, tmp_path_factory):
     """(model directory, the placement file tune wrote, its document) for nano-seg."""
@@ -106,6 +159,10 @@ def test_tune_measures_every_graph_and_writes_a_placement_the_pipeline_runs(tune
     for graph, measured in doc["graphs"].items():
         ref = measured["cpu:fp32"]
         assert ref["max_rel"] == 0 and ref["speedup"] == 1 and ref["median_ms"] > 0, graph
+    # each graph was timed in a child process of its own, after one that ran the frame: numpy,
+    # onnxruntime and a session in each
+    assert set(doc["measure_peak_mb"]) == {"feeds", *doc["graphs"]}
+    assert all(mb > 50 for mb in doc["measure_peak_mb"].values()), doc["measure_peak_mb"]
     # the frames ran through the whole pipeline in a child process: numpy, onnxruntime, the
     # sessions and their buffers
     assert doc["cpu_peak_mb"] > 50
@@ -125,6 +182,36 @@ def test_tune_measures_every_graph_and_writes_a_placement_the_pipeline_runs(tune
         points = toy_sweep(3000, seed=2)
         default = Pipeline.from_dir(model_dir, threads=1)
         assert np.array_equal(tuned_pipe.segment(points), default.segment(points))
+
+
+def test_tune_measures_and_places_the_split_projector_where_the_frame_runs_it(exported, tmp_path):
+    """With the projector split (as sweeps above 524,288 points run it), the split graphs are
+    what is timed and placed, every call of each: a file with the whole projector's placement
+    only would leave them on the CPU provider unmeasured."""
+    model_dir, _ = exported("nano-seg")
+    points = toy_sweep(6000, seed=3)
+    with pytest.raises(ValueError, match="point_chunk must be .* at least 2 points, got 1"):
+        tune(model_dir, points, runs=1, threads=1, out=tmp_path / "x.json", point_chunk=1)
+    assert not (tmp_path / "x.json").exists()
+
+    out = tmp_path / "split.json"
+    doc = tune(model_dir, points, runs=1, threads=1, out=out, memory=False, point_chunk=2048)
+    assert set(doc["graphs"]) == {*SPLIT_GRAPHS, "backbone", "head"}
+    assert doc["measured_on"]["point_chunk"] == 2048
+    assert set(doc["measure_peak_mb"]) == {"feeds", *doc["graphs"]}
+    for graph, measured in doc["graphs"].items():
+        ref = measured["cpu:fp32"]
+        assert ref["max_rel"] == 0 and ref["median_ms"] > 0, graph
+    chosen = doc["placements"]["fp32"]
+    assert set(chosen) == set(doc["graphs"])
+
+    split = Pipeline.from_dir(model_dir, threads=1, provider=str(out), point_chunk=2048)
+    for graph, placement in chosen.items():
+        p = split.placement[graph]
+        assert f"{p.provider}:{p.precision}" == placement, graph
+    if set(chosen.values()) == {"cpu:fp32"}:
+        whole = Pipeline.from_dir(model_dir, threads=1)
+        assert np.array_equal(split.segment(points), whole.segment(points))
 
 
 def _mutated(tmp_path, doc: dict, change) -> str:
@@ -159,8 +246,6 @@ def test_a_placement_measured_elsewhere_is_refused(tuned, tmp_path, change, prec
 
 def test_a_missing_or_broken_placement_file_says_how_to_measure_one(exported, tmp_path):
     model_dir, _ = exported("nano-seg")
-    from pointocc_runtime.model_dir import read_model_dir
-
     model = read_model_dir(model_dir)
     with pytest.raises(ProviderError, match=f"no {model_dir}/placement.json.*pointocc tune"):
         load_tuned(model, "tuned", None)
@@ -181,7 +266,9 @@ def test_tune_on_the_command_line(exported, tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc == json.loads(out.read_text())
     assert doc["cpu_peak_mb"] is None and doc["frames"]["fp32"]["peak_mb"] is None
-    assert doc["measured_on"] == {"points": str(sweep), "count": 4000, "runs": 1, "threads": 1}
+    assert doc["measured_on"] == {
+        "points": str(sweep), "count": 4000, "runs": 1, "threads": 1, "point_chunk": None
+    }  # fmt: skip
     grid = tmp_path / "labels.npy"
     rc = cli(["infer", "--model", str(model_dir), "--points", str(sweep), "--out", str(grid),
               "--provider", str(out), "--json"])  # fmt: skip
