@@ -299,8 +299,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
             torch_frame = torch_frame_timer(model, cloud)
         doc = bench(pipeline, cloud, runs=args.runs, torch_frame=torch_frame, log=log)
-        prepared = prepare_points(cloud, pipeline.config)
+        prepared = prepare_points(cloud, pipeline.config, pipeline.bounds)
         macs = stage_macs(pipeline.config, pipeline.model.manifest["backbone_macs"], prepared)
+        if doc["point_chunk"]:  # the split graphs run part of the point MLP again: not counted
+            del macs["projector"]
         docs.append(with_throughput(doc, macs))
     bar.clear()
     peak = None
@@ -633,6 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--plot", default=None, metavar="PNG",
         help="draw the per-stage medians beside PyTorch's frame (with --torch) into this PNG",
     )  # fmt: skip
+    _add_large_sweeps(p)
     _add_provider(p)
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_bench)

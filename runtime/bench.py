@@ -60,6 +60,8 @@ def bench(
     doc = {
         "points": int(len(points)),
         "runs": runs,
+        # points per call of the split projector, or None: the whole sweep in one call
+        "point_chunk": pipeline.split_chunk(len(points)),
         "stages": {
             s: {
                 "p50_ms": percentiles([f[s] for f in frames])["p50"],
@@ -118,8 +120,10 @@ def stage_peak(doc: dict, stage: str) -> str:
 
 
 def format_bench(doc: dict) -> str:
+    chunk = doc.get("point_chunk")
+    split = f", the projector in chunks of {chunk:,}" if chunk else ""
     lines = [
-        f"{doc['points']:,} points, {doc['runs']} runs",
+        f"{doc['points']:,} points, {doc['runs']} runs{split}",
         f"{'stage':<12} {'p50 ms':>10} {'p90 ms':>10}",
     ]
     rate = doc.get("gflop_per_s", {})

@@ -55,6 +55,7 @@ BENCH_KEYS = {
     # added by the implementation on top of the documented keys:
     "points",
     "runs",
+    "point_chunk",
     "macs",
     "gflop_per_s",
     "runtime",
@@ -355,12 +356,26 @@ def test_bench_reports_macs_and_throughput_per_stage(seg_dir, sweep_file, capsys
     """Every counted stage gets its MACs and GFLOP/s = 2 * MACs / its median time."""
     argv = ["bench", "--model", seg_dir, "--points", sweep_file, "--runs", "1", "--json"]
     doc = run_json(capsys, argv)
+    assert doc["point_chunk"] is None  # a small sweep runs whole
     assert set(doc["macs"]) == {"projector", "backbone", "head"}
     manifest = json.loads((seg_dir / "manifest.json").read_text())
     assert doc["macs"]["backbone"] == manifest["backbone_macs"] > 0
     for stage, rate in doc["gflop_per_s"].items():
         expected = 2 * doc["macs"][stage] / (doc["stages"][stage]["p50_ms"] / 1e3) / 1e9
         assert rate == pytest.approx(expected, rel=1e-12), stage
+
+
+def test_bench_of_the_split_projector_says_so_and_counts_no_projector_macs(
+    seg_dir, sweep_file, capsys
+):
+    """`bench --point-chunk N` times the split projector (as infer runs it) and reports its
+    chunk; the projector's MACs, counted for the whole-sweep graph, are left out rather than
+    given for graphs that run part of the point MLP again."""
+    argv = ["bench", "--model", seg_dir, "--points", sweep_file, "--runs", "1", "--json"]
+    doc = run_json(capsys, [*argv, "--point-chunk", "2048"])
+    assert doc["point_chunk"] == 2048
+    assert set(doc["stages"]) == SEG_STAGES and doc["stages"]["projector"]["p50_ms"] > 0
+    assert set(doc["macs"]) == {"backbone", "head"} == set(doc["gflop_per_s"])
 
 
 def test_bench_scaling_reports_each_point_count(seg_dir, sweep_file, capsys):
