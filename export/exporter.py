@@ -256,9 +256,10 @@ def _export_into(
     _write_json(tmp / MANIFEST, manifest)
     for key, _, file in files:
         r = manifest["export"][key]
+        rel = doc["graphs"][key]["max_rel"]  # what the bound is on: point_stats's sums are large
         log(
             f"  {file:<24} {r['bytes'] / 1e6:8.1f} MB {r['nodes']:6d} nodes  "
-            f"max abs diff {r['max_abs']:.2e}  ({r['seconds']:.1f} s)"
+            f"max abs diff {r['max_abs']:.2e}, rel {rel:.1e}  ({r['seconds']:.1f} s)"
         )
     return manifest
 

@@ -146,20 +146,24 @@ def read_nuscenes(path: Path) -> np.ndarray:
 
 def test_export_prints_one_line_per_graph_with_size_nodes_and_difference(seg_export):
     """Export exits 0 and prints, for each graph in order, its file name, size in MB, node count
-    and max abs diff against PyTorch; the figures agree with the files and the manifest."""
+    and max abs and relative diff against PyTorch; the figures agree with the files and the
+    manifest."""
     out, rc, stdout, _ = seg_export
     assert rc == 0
     manifest = json.loads((out / "manifest.json").read_text())
     pattern = re.compile(
-        r"^\s*([\w.]+\.onnx)\s+([\d.]+) MB\s+(\d+) nodes\s+max abs diff ([-+\d.e]+)", re.M
+        r"^\s*([\w.]+\.onnx)\s+([\d.]+) MB\s+(\d+) nodes\s+max abs diff ([-+\d.e]+), "
+        r"rel ([-+\d.e]+)",
+        re.M,
     )
     rows = pattern.findall(stdout)
     assert [r[0] for r in rows] == list(GRAPH_FILES), stdout
     assert sum("max abs diff" in line for line in stdout.splitlines()) == len(GRAPH_FILES)
-    for (file, mb, nodes, diff), name in zip(rows, CORE_GRAPHS + SPLIT + FORM_GRAPHS):
+    for (file, mb, nodes, diff, rel), name in zip(rows, CORE_GRAPHS + SPLIT + FORM_GRAPHS):
         assert float(mb) == pytest.approx((out / file).stat().st_size / 1e6, abs=0.051)
         assert int(nodes) == manifest["export"][name]["nodes"] > 0
         assert float(diff) == pytest.approx(manifest["export"][name]["max_abs"], rel=0.01)
+        assert float(rel) == pytest.approx(manifest["parity"]["graphs"][name]["max_rel"], rel=0.06)
         # point_stats's sums of squares are large numbers: bounded relatively in the manifest
         assert 0 <= float(diff) < 1e-3 or name.startswith("point_stats"), name
         assert manifest["parity"]["graphs"][name]["max_rel"] <= 1e-4, name
