@@ -17,11 +17,27 @@ def shared_file(folder: str, pattern: str) -> Path:
 
 
 @pytest.fixture(scope="session")
-def exported(tmp_path_factory):
+def seg_export(tmp_path_factory):
+    """`pointocc export --config nano-seg --out DIR`, once: (DIR, exit code, stdout, stderr)."""
+    import contextlib
+    import io
+
+    from pointocc.cli import main
+
+    out = tmp_path_factory.mktemp("cli-export") / "nano-seg"
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = main(["export", "--config", "nano-seg", "--out", str(out)])
+    return out, rc, stdout.getvalue(), stderr.getvalue()
+
+
+@pytest.fixture(scope="session")
+def exported(tmp_path_factory, request):
     """Export a nano preset once: exported(name) -> (model directory, PyTorch model).
 
     "nano-occ@r2" is nano-occ with the paper's x2 coarse grid and upsampling (nano-occ's head
-    answers its full grid)."""
+    answers its full grid). "nano-seg" is `seg_export`'s directory: the command exports the
+    seed-0 weights `build_model` gives here."""
     from pointocc_export.exporter import export_model
     from pointocc_export.weights import build_model
     from pointocc_runtime.config import get_config
@@ -35,8 +51,12 @@ def exported(tmp_path_factory):
             if ratio:
                 config = config.replace(occ_coarse_ratio=int(ratio))
             model, weights = build_model(config, None, seed=0)
-            out = tmp_path_factory.mktemp("models") / name.replace("@", "-")
-            export_model(model, out, weights=weights, log=lambda s: None)
+            if name == "nano-seg":
+                out, rc, _, stderr = request.getfixturevalue("seg_export")
+                assert rc == 0, stderr
+            else:
+                out = tmp_path_factory.mktemp("models") / name.replace("@", "-")
+                export_model(model, out, weights=weights, log=lambda s: None)
             cache[name] = (out, model)
         return cache[name]
 

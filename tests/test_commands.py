@@ -103,14 +103,6 @@ def snapshot(folder: Path) -> dict[str, tuple[bytes, int]]:
 
 
 @pytest.fixture(scope="module")
-def seg_export(tmp_path_factory):
-    """`pointocc export --config nano-seg --out DIR`, once: (DIR, exit code, stdout, stderr)."""
-    out = tmp_path_factory.mktemp("cli-export") / "nano-seg"
-    rc, stdout, stderr = run_main(["export", "--config", "nano-seg", "--out", out])
-    return out, rc, stdout, stderr
-
-
-@pytest.fixture(scope="module")
 def seg_dir(seg_export) -> Path:
     out, rc, _, stderr = seg_export
     assert rc == 0, stderr
