@@ -425,10 +425,12 @@ def tune(
     the file (default DIR/placement.json; written whole or not at all). Returns its document."""
     from .model_dir import read_model_dir
     from .pipeline import check_point_chunk, check_threads, split_chunk
+    from .preprocess import check_points
 
     say = log or (lambda line: None)
     model, threads = read_model_dir(model_dir), check_threads(threads)
     point_chunk = check_point_chunk(point_chunk, model)
+    points = check_points(points)  # here, not in a child process's traceback
     path = Path(out) if out is not None else model.path / PLACEMENT_FILE
     if not path.parent.is_dir():  # before minutes of measuring, not after
         raise FileNotFoundError(f"cannot write {path}: there is no folder {path.parent}")

@@ -13,6 +13,7 @@ from pointocc.cli import main as cli
 from pointocc_runtime.contract import SPLIT_GRAPHS
 from pointocc_runtime.model_dir import read_model_dir
 from pointocc_runtime.pipeline import Pipeline
+from pointocc_runtime.preprocess import PointsError
 from pointocc_runtime.providers import Placement, ProviderError
 from pointocc_runtime.synthetic import toy_sweep
 from pointocc_runtime.tune import (
@@ -192,6 +193,10 @@ def test_tune_measures_and_places_the_split_projector_where_the_frame_runs_it(ex
     points = toy_sweep(6000, seed=3)
     with pytest.raises(ValueError, match="point_chunk must be .* at least 2 points, got 1"):
         tune(model_dir, points, runs=1, threads=1, out=tmp_path / "x.json", point_chunk=1)
+    bad = points.copy()
+    bad[7, 2] = np.nan  # refused as the pipeline refuses it, before any child process runs
+    with pytest.raises(PointsError, match="1 hold NaN or Inf"):
+        tune(model_dir, bad, runs=1, threads=1, out=tmp_path / "x.json")
     assert not (tmp_path / "x.json").exists()
 
     out = tmp_path / "split.json"
