@@ -9,8 +9,9 @@ depends on the CPU, its matrix units, the provider's version and the model. `mea
 graph of one real frame (the CPU pipeline's own intermediate results) on every candidate
 placement, alternately so they see the same machine state, and records its median time and its
 largest difference from the CPU provider. It holds one session at a time, in a child process per
-graph, so tuning needs no more memory than the heaviest graph on its heaviest candidate: less
-than the frame itself. `choose` ranks, per run precision, the
+graph, so tuning needs the memory of the heaviest graph on its heaviest candidate: about the
+frame's own (on `occ`, 2.76 GB to time the backbone against 2.69 GB for the frame). `choose`
+ranks, per run precision, the
 combinations of per-graph candidates by their frame time, each graph's candidate being:
 
 - exact where it runs fp32: max_rel against the CPU provider <= `EXACT_MAX_REL` (reduced
