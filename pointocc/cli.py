@@ -372,11 +372,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     on_frame = _frame_renderer(args.render_dir, model.config) if args.render_dir else None
     with _progress(args, "eval", len(source)) as bar:
         log = progress_log(bar, args.json, notes=False)
-        result = evaluate(model, source, log=log, on_frame=on_frame, coarse_fit=args.coarse_fit)
+        result = evaluate(model, source, log=log, on_frame=on_frame, coarse_fit=args.coarse_fit,
+                          views=args.tta)  # fmt: skip
     if args.save:
         save_json(result, args.save)
     doc = eval_document(result, model.config.task)
     doc["split"] = args.split
+    doc["tta_views"] = args.tta
     if args.model:
         doc["runtime"] = model.describe()
     print(json.dumps(doc, indent=2) if args.json else format_table(result))
@@ -711,6 +713,12 @@ def build_parser() -> argparse.ArgumentParser:
         "original's recipe; default 0)",
     )  # fmt: skip
     p.add_argument(
+        "--ema", type=float, default=0.0, metavar="D",
+        help="keep a moving average of the weights with decay D (e.g. 0.998), updated every "
+        "step; validation scores it and the checkpoint ships it (not in the original's recipe; "
+        "default 0: none)",
+    )  # fmt: skip
+    p.add_argument(
         "--amp", choices=["auto", "on", "off"], default="auto",
         help="bf16 autocast: auto = on CUDA only; on = also on CPU (AVX-512/AMX)",
     )  # fmt: skip
@@ -736,6 +744,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--coarse-fit", action="store_true",
         help="occupancy: also score a perfect fit of the training grid on the full grid "
         "(the reference the coarsening leaves; `coarse_fit` in the JSON)",
+    )  # fmt: skip
+    p.add_argument(
+        "--tta", type=int, choices=(1, 2, 4, 8), default=1, metavar="N",
+        help="test-time augmentation: average the logits over N symmetries of the grid (1: "
+        "none; 2: also x negated; 4: every flip of x and y; 8: each also with x and y swapped); "
+        "N times the work (not the original's evaluation)",
     )  # fmt: skip
     _add_provider(p)
     p.add_argument("--json", action="store_true", help="print one JSON document")

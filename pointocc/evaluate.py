@@ -17,20 +17,31 @@ asked, "coarse_fit"):
   perfect fit of the training target gets; thin structures (a one-voxel road) lose to the
   2 x 2 x 2 coarsening, so on small grids it is far below 100%. It is a reference, not a strict
   bound: smooth logits can place a boundary inside a coarse voxel. At ratio 1 it is 100%.
+
+Test-time augmentation (`views` > 1, `pointocc eval --tta N`; not the original's evaluation):
+the sweep is also run under the first N of the 8 symmetries of the grid (1: as it is; 2: and x
+negated; 4: every flip of x and y; 8: each also with x and y swapped), each view's logits are
+mapped back (per point, or the coarse grid's axes undone) and their mean gives the labels.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
 import torch
 
 from pointocc_runtime.config import NUSCENES16_CLASSES
-from pointocc_runtime.pipeline import Pipeline, labels_from_logits
+from pointocc_runtime.pipeline import Pipeline, check_finite, labels_from_logits
 from pointocc_runtime.preprocess import prepare_points
 
+from .data.augment import (
+    check_occupancy_symmetric,
+    grid_symmetry_points,
+    undo_grid_symmetry,
+)
 from .losses import training_target
 from .metrics import (
     GRID_LABELS,
@@ -68,6 +79,68 @@ def pipeline_predict(pipeline: Pipeline, points: np.ndarray, return_coarse: bool
     return pipeline.occupancy(points, return_coarse=return_coarse)
 
 
+#: `pointocc eval --tta` view counts: the first N grid symmetries (`grid_symmetry_points`).
+TTA_VIEWS = (1, 2, 4, 8)
+
+
+def check_views(views: int, config) -> None:
+    """Raise unless `views` is a TTA view count that applies to the config."""
+    if views not in TTA_VIEWS:
+        raise ValueError(f"--tta takes one of {TTA_VIEWS} views, got {views}")
+    if views > 1 and config.task == "occ":
+        check_occupancy_symmetric(config.occ_size, config.occ_range)
+
+
+def _logits(model: PointOcc | Pipeline, points: np.ndarray) -> np.ndarray:
+    """Per-point logits (N, classes) (seg; NaN rows for points the pipeline drops) or coarse
+    occupancy logits (classes, X/r, Y/r, Z/r) (occ), as float32 numpy."""
+    if isinstance(model, Pipeline):
+        if model.config.task == "seg":
+            return model.segment(points, return_logits=True)[1]
+        return model.occupancy_logits(points)
+    model.eval()
+    with torch.no_grad():
+        prepared = prepare_points(points, model.config)
+        if model.config.task == "seg":
+            return model.point_logits(prepared).cpu().numpy()
+        return model.occupancy_logits(model.tpv(prepared)).cpu().numpy()
+
+
+def mean_view_logits(model: PointOcc | Pipeline, points: np.ndarray, views: int) -> np.ndarray:
+    """The mean logits over the first `views` grid symmetries of the sweep, each mapped back to
+    the sweep's own frame: per point (N, classes) (seg; NaN rows for points the pipeline drops)
+    or coarse (classes, X/r, Y/r, Z/r) (occ)."""
+    was_training = not isinstance(model, Pipeline) and model.training
+    try:
+        mean = None
+        for k in range(views):
+            logits = _logits(model, grid_symmetry_points(points, k))
+            if model.config.task == "occ":
+                logits = undo_grid_symmetry(logits, k, first=1)
+            mean = logits / views if mean is None else mean + logits / views
+    finally:
+        if was_training:
+            model.train()
+    return np.ascontiguousarray(mean, dtype=np.float32)
+
+
+def predict_views(
+    model: PointOcc | Pipeline, points: np.ndarray, views: int, return_coarse: bool = False
+):
+    """The labels of `mean_view_logits`: per point uint8 [N] (seg; 0 for points the pipeline
+    drops) or the occupancy grid uint8 (X, Y, Z), with `return_coarse` also the mean coarse
+    logits (occ)."""
+    mean = mean_view_logits(model, points, views)
+    if model.config.task == "seg":
+        labels = np.zeros(len(mean), np.uint8)
+        kept = np.isfinite(mean).all(axis=1)
+        labels[kept] = labels_from_logits(mean[kept], "seg")
+        return labels
+    check_finite(mean, "coarse voxels", axis=0)
+    labels = occupancy_labels(torch.from_numpy(mean), model.config.occ_coarse_ratio).numpy()
+    return (labels, mean) if return_coarse else labels
+
+
 def training_labels(occupancy: np.ndarray, ratio: int) -> np.ndarray:
     """Full-grid occupancy labels uint8 (X, Y, Z) -> the head's training labels uint8
     (X/r, Y/r, Z/r) for a config's occ_coarse_ratio r: `training_target`, 255 = ignored."""
@@ -90,16 +163,22 @@ def evaluate(
     log: Callable[[str], None] = lambda s: None,
     on_frame: Callable[[Any, np.ndarray], None] | None = None,
     coarse_fit: bool = False,
+    views: int = 1,
 ) -> dict[str, Any]:
     """Metrics of the model (PyTorch, or an exported ONNX pipeline) on every frame of a source
-    (see `pointocc.metrics`); `on_frame(frame, labels)` sees each frame and its prediction.
+    (see `pointocc.metrics`); `on_frame(frame, labels)` sees each frame and its prediction;
+    `views` > 1 averages the logits over that many grid symmetries of each sweep.
 
     Occupancy results also hold "training_grid" and, with `coarse_fit`, "coarse_fit" (see the
     module docstring)."""
     config = model.config
+    check_views(views, config)
     onnx = isinstance(model, Pipeline)
     occ = config.task == "occ"
     run = pipeline_predict if onnx else predict
+    if views > 1:
+        run = partial(predict_views, views=views)
+
     cm = ConfusionMatrix(config.num_classes)
     if occ:
         cm_train, cm_fit = ConfusionMatrix(config.num_classes), ConfusionMatrix(config.num_classes)

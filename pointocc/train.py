@@ -15,10 +15,16 @@ each rank takes its share of a global batch of B x world frames and DDP averages
 Determinism and resume: the data order of epoch e is a permutation seeded by (seed, e), each
 frame's augmentation by (seed, e, frame index), and the torch RNG state (drop path) is saved in
 every checkpoint, so a run interrupted and resumed reaches the same weights as one that was not.
+
+Weight averaging (`--ema D`, not in the original's recipe): an exponential moving average of
+the weights, updated after every optimizer step, is what validation scores and what the
+checkpoint's "state_dict" holds (so eval, export and info take it); the optimised weights travel
+beside it as "train_state_dict" for resume.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -93,6 +99,7 @@ class TrainSettings:
     augment: bool = True  # segmentation only
     occ_augment: bool = False  # occupancy grid symmetries (not the original's recipe)
     occ_mix: float = 0.0  # occupancy: chance of a sector swap with another scene (not either)
+    ema: float = 0.0  # decay of the weights' moving average; 0: none (not in the original)
     log_every: int = 10
     checkpoint_every: int = 0  # iterations; 0: at the end of each epoch only
 
@@ -114,6 +121,29 @@ def learning_rate(step: int, total: int, s: TrainSettings) -> float:
         return s.warmup_start_lr + (s.lr - s.warmup_start_lr) * step / warm
     progress = (step - warm) / max(total - warm, 1)
     return s.min_lr + 0.5 * (s.lr - s.min_lr) * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+class WeightAverage:
+    """An exponential moving average of a model's weights (parameters and float buffers; the
+    integer ones are copied). The decay ramps up as min(decay, (1 + t) / (10 + t)) at update t,
+    so the first updates follow the weights closely rather than the random initialisation."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"--ema is a decay in (0, 1), e.g. 0.998; got {decay}")
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int) -> None:
+        """Fold in the weights after optimizer step `step` (0-based)."""
+        d = min(self.decay, (1 + step) / (10 + step))
+        ours = self.model.state_dict()
+        for name, value in model.state_dict().items():
+            if value.dtype.is_floating_point:
+                ours[name].lerp_(value, 1.0 - d)
+            else:
+                ours[name].copy_(value)
 
 
 def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
@@ -213,6 +243,7 @@ class Trainer:
             kept = load_imagenet_swin(self.model.lidar_backbone, imagenet)
             self.log(f"ImageNet Swin-T weights from {imagenet} ({len(kept)} entries kept fresh)")
         self.model.to(self.device).train()
+        self.ema = WeightAverage(self.model, settings.ema) if settings.ema else None
         self.loss_model = LossModel(self.model).to(self.device)
         self.ddp = self.loss_model
         if self.world > 1:
@@ -240,12 +271,18 @@ class Trainer:
     def checkpoint_path(self, name: str = "last.pt") -> Path:
         return self.out / name
 
+    @property
+    def shipped(self) -> PointOcc:
+        """The weights validation scores and the checkpoint ships: the average, if kept."""
+        return self.ema.model if self.ema else self.model
+
     def save(self, name: str = "last.pt") -> None:
         if self.rank != 0:
             return
         self.out.mkdir(parents=True, exist_ok=True)
+        extra = {"train_state_dict": self.model.state_dict()} if self.ema else {}
         save_checkpoint(
-            self.model,
+            self.shipped,
             str(self.checkpoint_path(name)),
             optimizer=self.optimizer.state_dict(),
             global_iter=self.step,
@@ -253,6 +290,7 @@ class Trainer:
             total_iters=self.total,
             settings=json.dumps(asdict(self.s)),
             torch_rng=torch.get_rng_state(),
+            **extra,
         )
 
     def resume(self, path: str | Path) -> None:
@@ -261,7 +299,14 @@ class Trainer:
             raise ValueError(f"{path} is not a training checkpoint of pointocc; --resume needs one")
         if PointOccConfig.from_json(payload["config"]) != self.config:
             raise ValueError(f"{path} was trained with another config; resume needs the same one")
-        self.model.load_state_dict(payload["state_dict"])
+        averaged = "train_state_dict" in payload
+        if averaged != bool(self.ema):
+            kept = "keeps a" if averaged else "keeps no"
+            raise ValueError(f"{path} {kept} weight average; resume with the --ema it was "
+                             "trained with")  # fmt: skip
+        self.model.load_state_dict(payload["train_state_dict" if averaged else "state_dict"])
+        if self.ema:
+            self.ema.model.load_state_dict(payload["state_dict"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.step = int(payload["global_iter"])
         torch.set_rng_state(payload["torch_rng"])
@@ -300,6 +345,8 @@ class Trainer:
                 totals[k] = totals.get(k, 0.0) + v / len(indices)
         norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.s.grad_clip)
         self.optimizer.step()
+        if self.ema:
+            self.ema.update(self.model, self.step)
         self.step += 1
         return {"loss": sum(totals.values()), **totals, "lr": lr, "grad_norm": float(norm)}
 
@@ -368,9 +415,12 @@ class Trainer:
         self.save()
         if self.val is None or self.rank != 0:
             return
-        result = evaluate(self.model, self.val)
-        self.model.train()
+        result = evaluate(self.shipped, self.val)
         doc = {"iter": self.step, "epoch": epoch, **eval_document(result, self.config.task)}
+        if self.ema:  # the optimised weights too: what the average adds
+            raw = eval_document(evaluate(self.model, self.val), self.config.task)
+            doc["optimised"] = {k: raw[k] for k in ("miou", "geometry_iou") if k in raw}
+        self.model.train()
         self.history.append(doc)
         save_json(result, self.out / f"eval_epoch{epoch:03d}.json")
         with open(self.out / "eval_log.jsonl", "a") as fh:
@@ -379,6 +429,8 @@ class Trainer:
             writer.add_scalar("val/miou", result["miou"] or 0.0, self.step)
         grid = result.get("training_grid")
         also = f" (training grid {_pct(grid['miou'])})" if grid else ""
+        if self.ema:
+            also += f" (optimised weights {_pct(doc['optimised']['miou'])})"
         self.log(f"epoch {epoch}: val mIoU {_pct(result['miou'])}{also}")
         self.log(format_table(result))
 
@@ -423,7 +475,7 @@ def main_train(args, log=print) -> int:
         iters=args.iters, epochs=args.epochs, batch=args.batch, lr=args.lr,
         warmup_iters=args.warmup, seed=args.seed, log_every=args.log_every,
         checkpoint_every=args.checkpoint_every, augment=not args.no_augment,
-        occ_augment=args.occ_augment, occ_mix=args.occ_mix,
+        occ_augment=args.occ_augment, occ_mix=args.occ_mix, ema=args.ema,
         amp={"auto": None, "on": True, "off": False}[args.amp],
     )  # fmt: skip
     train_source = open_source(args.data, config, "train")
@@ -448,4 +500,4 @@ def _val_spec(spec: str) -> str:
     return spec
 
 
-__all__ = ["LossModel", "TrainSettings", "Trainer", "learning_rate", "main_train"]
+__all__ = ["LossModel", "TrainSettings", "Trainer", "WeightAverage", "learning_rate", "main_train"]

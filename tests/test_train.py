@@ -156,18 +156,24 @@ def test_sector_mixing_is_drawn_per_frame_and_repeats_exactly(tmp_path):
         Trainer(config, open_source("synthetic:1", config), tmp_path, mixed, **quiet)
 
 
-def _state(path):
-    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+def _state(path, key="state_dict"):
+    return torch.load(path, map_location="cpu", weights_only=True)[key]
 
 
 @pytest.mark.parametrize(
-    "preset, iters, batch, stop", [("nano-seg", 4, 2, 2), ("nano-occ", 3, 1, 1)]
+    "preset, iters, batch, stop, ema",
+    [("nano-seg", 4, 2, 2, 0.0), ("nano-occ", 3, 1, 1, 0.0), ("nano-occ", 3, 1, 1, 0.9)],
 )
-def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path, preset, iters, batch, stop):
-    """Both tasks' training paths (occupancy samples its grid by `GridSampling`)."""
+def test_interrupted_and_resumed_run_reaches_the_same_weights(
+    tmp_path, preset, iters, batch, stop, ema
+):
+    """Both tasks' training paths (occupancy samples its grid by `GridSampling`), and with a
+    weight average, both the average and the optimised weights."""
     config = get_config(preset)
     source = open_source("synthetic:3", config)
-    settings = TrainSettings(iters=iters, batch=batch, warmup_iters=1, seed=0, log_every=100)
+    settings = TrainSettings(
+        iters=iters, batch=batch, warmup_iters=1, seed=0, log_every=100, ema=ema
+    )
     Trainer(config, source, tmp_path / "straight", settings, log=lambda s: None).fit()
     resumed = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
     resumed.fit(stop_after=stop)
@@ -179,10 +185,71 @@ def test_interrupted_and_resumed_run_reaches_the_same_weights(tmp_path, preset, 
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+    if ema:
+        a = _state(tmp_path / "straight" / "last.pt", "train_state_dict")
+        b = _state(tmp_path / "resumed" / "last.pt", "train_state_dict")
+        assert all(torch.equal(a[key], b[key]) for key in a)
     # and the weights did move
     fresh = Trainer(config, source, tmp_path / "x", settings, log=lambda s: None).model
     assert not torch.equal(fresh.state_dict()["tpv_aggregator.classifier.weight"],
                            a["tpv_aggregator.classifier.weight"])  # fmt: skip
+
+
+def test_the_weight_average_follows_its_ramped_decay_and_copies_integer_buffers():
+    from pointocc.train import WeightAverage
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    average = WeightAverage(net, 0.5)
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+    expect = {k: v.clone() for k, v in start.items() if v.dtype.is_floating_point}
+    for step in range(3):  # decays min(0.5, 1/10, 2/11, 3/12) = 0.1, 0.18.., 0.25
+        net(torch.randn(4, 3))  # BatchNorm's running statistics and its batch count move
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(1.0)
+        d = min(0.5, (1 + step) / (10 + step))
+        for k, v in net.state_dict().items():
+            if k in expect:
+                expect[k] = d * expect[k] + (1 - d) * v
+        average.update(net, step)
+    ours = average.model.state_dict()
+    for k, v in expect.items():
+        torch.testing.assert_close(ours[k], v, rtol=0, atol=1e-6)
+    assert int(ours["1.num_batches_tracked"]) == 3  # copied, not averaged
+    assert not average.model.training
+    assert not any(p.requires_grad for p in average.model.parameters())
+    with pytest.raises(ValueError, match=r"--ema is a decay in \(0, 1\), e.g. 0.998; got 1.0"):
+        WeightAverage(net, 1.0)
+
+
+def test_a_run_with_a_weight_average_ships_it_and_resumes_only_with_one(tmp_path):
+    """The checkpoint's state_dict (what eval and export load) is the average, the optimised
+    weights ride beside it; a run's resume must keep (or not keep) an average as it did."""
+    config = get_config("nano-occ")
+    source = open_source("synthetic:2", config)
+    quiet = {"log": lambda s: None}
+    settings = TrainSettings(iters=2, warmup_iters=1, log_every=100, ema=0.9)
+    trainer = Trainer(config, source, tmp_path / "ema", settings, **quiet)
+    trainer.fit()
+    path = tmp_path / "ema" / "last.pt"
+    shipped, optimised = _state(path), _state(path, "train_state_dict")
+    for key, value in trainer.ema.model.state_dict().items():
+        assert torch.equal(shipped[key], value), key
+    for key, value in trainer.model.state_dict().items():
+        assert torch.equal(optimised[key], value), key
+    name = "tpv_aggregator.classifier.weight"
+    assert not torch.equal(shipped[name], optimised[name])
+    assert torch.equal(load_checkpoint(str(path)).state_dict()[name], shipped[name])
+    plain = Trainer(config, source, tmp_path / "plain", dataclasses.replace(settings, ema=0.0),
+                    **quiet)  # fmt: skip
+    with pytest.raises(ValueError, match="keeps a weight average; resume with the --ema"):
+        plain.resume(path)
+    plain.fit()
+    with pytest.raises(ValueError, match="keeps no weight average; resume with the --ema"):
+        Trainer(config, source, tmp_path / "x", settings, **quiet).resume(
+            tmp_path / "plain" / "last.pt"
+        )
 
 
 @pytest.mark.parametrize("preset, port", [("nano-seg", 29533), ("nano-occ", 29534)])
@@ -241,19 +308,24 @@ def test_train_and_eval_commands_write_checkpoint_logs_and_metrics(tmp_path, cap
     out = tmp_path / "run"
     rc = main(["train", "--config", "nano-occ", "--data", "synthetic:2", "--val", "synthetic:1",
                "--out", str(out), "--iters", "2", "--warmup", "1",
-               "--occ-mix", "0.5"])  # fmt: skip
+               "--occ-mix", "0.5", "--ema", "0.9"])  # fmt: skip
     assert rc == 0
     assert {"last.pt", "train_log.jsonl", "eval_log.jsonl"} <= {p.name for p in out.iterdir()}
     settings = json.loads(torch.load(out / "last.pt", weights_only=True)["settings"])
     assert settings["occ_mix"] == 0.5 and settings["occ_augment"] is False
+    assert settings["ema"] == 0.9
+    (epoch,) = [json.loads(line) for line in (out / "eval_log.jsonl").read_text().splitlines()]
+    assert set(epoch["optimised"]) == {"miou", "geometry_iou"}  # beside the average's own
     model = load_checkpoint(str(out / "last.pt"))
     assert model.config == get_config("nano-occ")
     capsys.readouterr()
     assert main(["eval", "--checkpoint", str(out / "last.pt"), "--data", "synthetic:1",
                  "--json"]) == 0  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc) == {"task", "miou", "iou", "geometry_iou", "training_grid", "split"}
+    assert set(doc) == {"task", "miou", "iou", "geometry_iou", "training_grid", "split",
+                        "tta_views"}  # fmt: skip
     assert doc["task"] == "occ" and len(doc["iou"]) == 16 and doc["split"] == "val"
+    assert doc["tta_views"] == 1
     assert 0 <= doc["geometry_iou"] <= 1
     assert set(doc["training_grid"]) == {"miou", "geometry_iou", "iou"}
     assert all(v is None or 0 <= v <= 1 for v in doc["iou"].values())

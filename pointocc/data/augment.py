@@ -50,26 +50,49 @@ def check_occupancy_symmetric(occ_size, occ_range) -> None:
         )
 
 
+def grid_symmetry_points(points: np.ndarray, k: int) -> np.ndarray:
+    """Points [N, C>=3] under grid symmetry k in 0..7 (a copy): bit 0 negates x, bit 1 negates
+    y, then bit 2 swaps x and y."""
+    out = points.copy()
+    if k & 1:
+        out[:, 0] = -out[:, 0]
+    if k & 2:
+        out[:, 1] = -out[:, 1]
+    if k & 4:
+        out[:, [0, 1]] = out[:, [1, 0]]
+    return out
+
+
+def grid_symmetry(grid: np.ndarray, k: int, first: int = 0) -> np.ndarray:
+    """A grid whose axes first, first + 1 are x, y under grid symmetry k (a view).
+
+    Voxel i along x has centre x0 + (i + 0.5) d; with x0 = -x1 its mirror -centre is the centre
+    of voxel X - 1 - i, so negating x reverses the x axis exactly (likewise y), and swapping x
+    and y transposes the two axes."""
+    if k & 1:
+        grid = np.flip(grid, first)
+    if k & 2:
+        grid = np.flip(grid, first + 1)
+    if k & 4:
+        grid = np.swapaxes(grid, first, first + 1)
+    return grid
+
+
+def undo_grid_symmetry(grid: np.ndarray, k: int, first: int = 0) -> np.ndarray:
+    """The inverse of `grid_symmetry`: the swap undone first, then the flips (a view)."""
+    if k & 4:
+        grid = np.swapaxes(grid, first, first + 1)
+    return grid_symmetry(grid, k & 3, first)
+
+
 def augment_occupancy(
     points: np.ndarray, occupancy: np.ndarray, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Points [N, C>=3] and labels [X, X, Z] -> both under one random grid symmetry (copies).
-
-    Voxel i along x has centre x0 + (i + 0.5) d; with x0 = -x1 its mirror -centre is the centre
-    of voxel X - 1 - i, so negating x reverses the grid's first axis exactly (likewise y), and
-    swapping x and y transposes the grid's first two axes.
-    """
-    out, occ = points.copy(), occupancy
+    """Points [N, C>=3] and labels [X, X, Z] -> both under one random grid symmetry (copies)."""
     flip = rng.integers(0, 4)  # bit 0: x, bit 1: y
     swap = rng.integers(0, 2)
-    if flip & 1:
-        out[:, 0], occ = -out[:, 0], occ[::-1]
-    if flip & 2:
-        out[:, 1], occ = -out[:, 1], occ[:, ::-1]
-    if swap:
-        out[:, [0, 1]] = out[:, [1, 0]]
-        occ = occ.transpose(1, 0, 2)
-    return out, np.ascontiguousarray(occ)
+    k = int(flip) | int(swap) << 2
+    return grid_symmetry_points(points, k), np.ascontiguousarray(grid_symmetry(occupancy, k))
 
 
 def in_sector(xy: np.ndarray, start: float, width: float) -> np.ndarray:
