@@ -57,19 +57,15 @@ def predict(model: PointOcc, points: np.ndarray, return_coarse: bool = False):
     """uint8 labels: per point (seg, 1..16) or the dense occupancy grid (occ); for occ with
     `return_coarse`, also the coarse logits (classes, X/r, Y/r, Z/r) as numpy. The model runs in
     eval mode (no drop path), whatever its mode, which is restored after."""
-    config = model.config
     was_training = model.training
-    model.eval()
     try:
-        with torch.no_grad():
-            prepared = prepare_points(points, config)
-            if config.task == "seg":
-                return labels_from_logits(model.point_logits(prepared).cpu().numpy(), "seg")
-            coarse = model.occupancy_logits(model.tpv(prepared)).cpu()
-            labels = occupancy_labels(coarse, config.occ_coarse_ratio).numpy()
-            return (labels, coarse.numpy()) if return_coarse else labels
+        logits = _logits(model, points)
     finally:
         model.train(was_training)
+    if model.config.task == "seg":
+        return labels_from_logits(logits, "seg")
+    labels = occupancy_labels(torch.from_numpy(logits), model.config.occ_coarse_ratio).numpy()
+    return (labels, logits) if return_coarse else labels
 
 
 def pipeline_predict(pipeline: Pipeline, points: np.ndarray, return_coarse: bool = False):
@@ -178,7 +174,6 @@ def evaluate(
     run = pipeline_predict if onnx else predict
     if views > 1:
         run = partial(predict_views, views=views)
-
     cm = ConfusionMatrix(config.num_classes)
     if occ:
         cm_train, cm_fit = ConfusionMatrix(config.num_classes), ConfusionMatrix(config.num_classes)
