@@ -42,6 +42,7 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PointOccConfig
+from pointocc_runtime.io import write_atomic
 from pointocc_runtime.preprocess import occupancy_queries, prepare_points
 
 from .data.augment import (
@@ -310,6 +311,9 @@ class Trainer:
         self.optimizer.load_state_dict(payload["optimizer"])
         self.step = int(payload["global_iter"])
         torch.set_rng_state(payload["torch_rng"])
+        if self.rank == 0:  # a run stopped after its last checkpoint logged steps it now repeats
+            for name in ("train_log.jsonl", "eval_log.jsonl"):
+                _drop_records_after(self.out / name, self.step)
         self.log(f"resumed from {path} at iteration {self.step}/{self.total}")
 
     # -- the loop ------------------------------------------------------------------------------
@@ -433,6 +437,17 @@ class Trainer:
             also += f" (optimised weights {_pct(doc['optimised']['miou'])})"
         self.log(f"epoch {epoch}: val mIoU {_pct(result['miou'])}{also}")
         self.log(format_table(result))
+
+
+def _drop_records_after(path: Path, step: int) -> None:
+    """Keep the JSON lines of `path` whose "iter" is at most `step` (rewritten atomically), so a
+    resumed run's log holds each iteration once."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = [line for line in lines if line.strip() and json.loads(line)["iter"] <= step]
+    if len(kept) < len(lines):
+        write_atomic(path, lambda tmp: Path(tmp).write_text("".join(kept)))
 
 
 def _bar(step: int, total: int, width: int = 24) -> str:

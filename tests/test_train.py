@@ -4,6 +4,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -178,9 +179,15 @@ def test_interrupted_and_resumed_run_reaches_the_same_weights(
     resumed = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
     resumed.fit(stop_after=stop)
     assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)["global_iter"] == stop
+    # the run goes on past its checkpoint and is killed: its log holds steps the resume repeats
+    shutil.copy(tmp_path / "resumed" / "last.pt", tmp_path / "at_stop.pt")
+    resumed.fit()
     again = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
-    again.resume(tmp_path / "resumed" / "last.pt")
+    again.resume(tmp_path / "at_stop.pt")
     again.fit()
+    logs = [(tmp_path / run / "train_log.jsonl").read_text() for run in ("straight", "resumed")]
+    assert [json.loads(line)["iter"] for line in logs[1].splitlines()] == list(range(1, iters + 1))
+    assert logs[1] == logs[0]  # each step once, with the same loss, lr and gradient norm
     a, b = _state(tmp_path / "straight" / "last.pt"), _state(tmp_path / "resumed" / "last.pt")
     assert a.keys() == b.keys()
     for key in a:
