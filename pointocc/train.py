@@ -441,13 +441,21 @@ class Trainer:
 
 def _drop_records_after(path: Path, step: int) -> None:
     """Keep the JSON lines of `path` whose "iter" is at most `step` (rewritten atomically), so a
-    resumed run's log holds each iteration once."""
+    resumed run's log holds each iteration once. A line cut short by the kill is dropped too."""
     if not path.is_file():
         return
     lines = path.read_text().splitlines(keepends=True)
-    kept = [line for line in lines if line.strip() and json.loads(line)["iter"] <= step]
+    kept = [line for line in lines if _logged_iter(line) <= step]
     if len(kept) < len(lines):
         write_atomic(path, lambda tmp: Path(tmp).write_text("".join(kept)))
+
+
+def _logged_iter(line: str) -> float:
+    """The "iter" of one log line; infinity for a line that is not a whole record."""
+    try:
+        return json.loads(line)["iter"] if line.endswith("\n") else math.inf
+    except (ValueError, KeyError, TypeError):
+        return math.inf
 
 
 def _bar(step: int, total: int, width: int = 24) -> str:

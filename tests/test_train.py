@@ -182,6 +182,8 @@ def test_interrupted_and_resumed_run_reaches_the_same_weights(
     # the run goes on past its checkpoint and is killed: its log holds steps the resume repeats
     shutil.copy(tmp_path / "resumed" / "last.pt", tmp_path / "at_stop.pt")
     resumed.fit()
+    with open(tmp_path / "resumed" / "train_log.jsonl", "a") as fh:
+        fh.write('{"iter": ')  # and the kill cut its last line short
     again = Trainer(config, source, tmp_path / "resumed", settings, log=lambda s: None)
     again.resume(tmp_path / "at_stop.pt")
     again.fit()
