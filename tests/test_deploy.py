@@ -16,9 +16,12 @@ from pointocc.model.deploy import (
     DeployPointMLP,
     ErfGELU,
     deploy_swin,
+    hw_matrix,
     run_grid_head,
     softplus,
+    tap_sum,
 )
+from pointocc.model.deploy.projector import pool_level
 from pointocc.model.projector import STAT_BLOCK, BatchStatNorm, point_mlp
 from pointocc.model.swin import PatchMerging
 from pointocc_runtime.config import PLANES, get_config
@@ -140,6 +143,33 @@ def test_pool_tree_equals_scatter_max_bitwise(seed):
     assert len(tree.levels) == POOL_DEPTH and tree.rows.shape == (m, k)
     assert all(level.shape[1] == ARITY and len(level) >= 2 for level in tree.levels)
     assert np.array_equal(pool_with_tree(features, tree), pool_reference(features, slot, m * k))
+
+
+def pool_in_graph(features: np.ndarray, tree) -> np.ndarray:
+    """The projector graph's pooling (`pool_level` per level) of features [N, C] -> [M * K, C]."""
+    rows, outs = torch.from_numpy(features), []
+    for depth, level in enumerate(tree.levels, 1):
+        rows = pool_level(rows, torch.from_numpy(level), depth == len(tree.levels))
+        outs.append(rows)
+    table = torch.cat(outs + [rows.new_zeros(1, features.shape[1])])
+    return table[torch.from_numpy(tree.rows.ravel())].numpy()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_graph_pooling_levels_equal_scatter_max_bitwise(seed):
+    """The graph's levels (ARITY row gathers and a maximum; the last one a gather and an amax)
+    pool to the bits of a scatter-max, on skewed slots and on a slot that widens the last level."""
+    rng = np.random.default_rng(seed)
+    m, k, n = 7, 3, 2500
+    slot = np.minimum(rng.geometric(0.02 if seed % 2 else 0.5, n) - 1, m * k)
+    features = rng.standard_normal((n, 5)).astype(np.float32)
+    tree = pool_tree(slot, m, k)
+    assert np.array_equal(pool_in_graph(features, tree), pool_reference(features, slot, m * k))
+    wide = np.zeros(ARITY**POOL_DEPTH + 9, np.int64)  # one slot past the fixed tree
+    features = rng.standard_normal((len(wide), 2)).astype(np.float32)
+    tree = pool_tree(wide, 1, 1)
+    assert tree.levels[-1].shape[1] > ARITY
+    assert np.array_equal(pool_in_graph(features, tree), pool_reference(features, wide, 1))
 
 
 def test_pool_tree_pools_a_slot_fuller_than_the_fixed_tree_in_a_wider_last_level():
@@ -290,6 +320,26 @@ def test_deployed_heads_equal_the_faithful_head(name):
             coarse = model.occupancy_logits(tpv)  # (classes, X, Y, Z)
             ours = grid.permute(2, 0, 1).reshape(coarse.shape)
             assert rel(ours, coarse) < REL
+
+
+def test_hw_matrix_places_every_tap_and_sums_repeated_ones():
+    """The grid head's dense HW taps: each row holds its taps' weights at their indices, a
+    repeated index (a tap clamped at a border) the sum of its weights, zeros elsewhere; its
+    product with the rows equals the taps' weighted sum to float32 rounding."""
+    rng = np.random.default_rng(0)
+    g, t, rows, hidden = 40, 9, 23, 16
+    index = rng.integers(0, rows, (g, t))
+    index[:5, 1] = index[:5, 0]  # repeats
+    weight = rng.uniform(0, 1, (g, t)).astype(np.float32)
+    dense = hw_matrix(torch.from_numpy(index), torch.from_numpy(weight), rows).numpy()
+    expected = np.zeros((g, rows))
+    np.add.at(expected, (np.repeat(np.arange(g), t), index.ravel()), weight.ravel())
+    assert dense.shape == (g, rows)
+    assert np.abs(dense - expected).max() < 1e-6  # float32 sums of at most 9 weights <= 1
+    assert np.all(dense[expected == 0] == 0)
+    table = torch.randn(rows, hidden)
+    taps = tap_sum(table, torch.from_numpy(index), torch.from_numpy(weight))
+    assert rel(torch.from_numpy(dense) @ table, taps) < REL
 
 
 @pytest.mark.parametrize("h,w,shift", [(7, 7, 0), (9, 16, 0), (9, 16, 3), (14, 21, 3)])

@@ -15,7 +15,7 @@ docs/graphs.md. The files mirror the faithful model:
 """
 
 from .encoder import DeployEncoder
-from .head import FoldedDecoder, GridHead, PointHead, run_grid_head, softplus, tap_sum
+from .head import FoldedDecoder, GridHead, PointHead, hw_matrix, run_grid_head, softplus, tap_sum
 from .projector import DeployPointMLP, DeployProjector, padded_sum
 from .split import SplitPlanes, SplitPointMLP, split_graphs
 from .swin import (
@@ -47,6 +47,7 @@ __all__ = [
     "WindowOrderMSA",
     "conv1x1",
     "deploy_swin",
+    "hw_matrix",
     "padded_sum",
     "run_grid_head",
     "softplus",

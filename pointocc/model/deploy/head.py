@@ -13,7 +13,8 @@ What changes against the faithful head (docs/graphs.md, "Heads"):
   onnxruntime's CPU provider 2x slower than "split" (docs/performance.md). Beyond torch's
   threshold 20 either differs from torch's softplus by under 2e-9.
 - For the fixed occupancy grid (`GridHead`) the queries are separable: a column reads HW once
-  (9 taps) for all its heights and the per-frame grid table with 2 + 2 taps. A call's columns are
+  (9 taps, as a dense row over the call's HW rows: `hw_matrix`) for all its heights and the
+  per-frame grid table with 2 + 2 taps. A call's columns are
   compact in (phi, rho), so they read few rows of either table
   (`pointocc_runtime.sampling.grid_chunks`): the runtime hands each call only those rows, and
   the call applies every column's 4 side taps as one dense matrix product, instead of gathering
@@ -43,6 +44,18 @@ def tap_sum(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
     gathered = rows[index].flatten(2)  # (Q, T, row)
     out = weight.unsqueeze(1) @ gathered  # (Q, 1, row)
     return out.reshape(index.shape[0], *rows.shape[1:])
+
+
+def hw_matrix(index: Tensor, weight: Tensor, rows: int) -> Tensor:
+    """Taps index / weight (G, T) into `rows` rows as a dense (G, rows) matrix, the weights of
+    repeated indices summed: `tap_sum(table, index, weight)` = hw_matrix(...) @ table.
+
+    Built in the graph from a one-hot comparison, so the contract keeps its taps. A grid head
+    call reads few HW rows (228 on average for 256 `occ` columns, 41 for `occ-t`), and the
+    dense product beats gathering (G, T, hidden) rows, which OpenVINO does with its reference
+    (scalar) kernel (docs/performance.md, "The grid head's HW taps")."""
+    onehot = (index.unsqueeze(-1) == torch.arange(rows, device=index.device)).to(weight.dtype)
+    return (weight.unsqueeze(1) @ onehot).squeeze(1)  # (G, 1, T) @ (G, T, rows)
 
 
 def softplus(x: Tensor) -> Tensor:
@@ -113,7 +126,8 @@ class GridHead(nn.Module):
     (`pointocc_runtime.sampling.GridChunk.inputs`): hw_table of tpv_hw and side_table of the
     grid table (WD and DH already at the grid's heights, `DeployEncoder`). A column is a
     weighted sum of 2 + 2 rows of (Z * hidden) of side_table, taken over the call's R rows as a
-    (G, R) @ (R, Z * hidden) product, plus HW once (9 taps of hw_table).
+    (G, R) @ (R, Z * hidden) product, plus HW once: its 9 taps placed over the call's R_hw
+    rows of hw_table in the graph (`hw_matrix`), a (G, R_hw) @ (R_hw, hidden) product.
     """
 
     def __init__(self, config: PointOccConfig, head: TPVHead, form: str = "split"):
@@ -132,7 +146,8 @@ class GridHead(nn.Module):
         """A call's table rows + the taps of its G columns -> logits (G, Z, classes)."""
         g, hidden = hw_index.shape[0], hw_table.shape[1]
         side = side_matrix @ side_table  # (G, R) @ (R, Z * hidden)
-        h = side.reshape(g, -1, hidden) + tap_sum(hw_table, hw_index, hw_weight).unsqueeze(1)
+        hw = hw_matrix(hw_index, hw_weight, hw_table.shape[0]) @ hw_table  # (G, hidden)
+        h = side.reshape(g, -1, hidden) + hw.unsqueeze(1)
         return self.decode(h)  # (G, Z, classes)
 
 
@@ -154,6 +169,7 @@ __all__ = [
     "FoldedDecoder",
     "GridHead",
     "PointHead",
+    "hw_matrix",
     "native_softplus",
     "run_grid_head",
     "softplus",

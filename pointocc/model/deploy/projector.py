@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANES
+from pointocc_runtime.pooling import ARITY
 
 from ..projector import STAT_BLOCK, BatchStatNorm, Projector
 
@@ -42,6 +43,23 @@ def padded_sum(x: Tensor, mask: Tensor) -> Tensor:
     their sum), the padding multiplied by zero."""
     blocks = mask @ x.reshape(mask.shape[0], STAT_BLOCK, x.shape[1])  # (blocks, 1, C)
     return blocks.sum(0)[0]  # (C,)
+
+
+def pool_level(x: Tensor, level: Tensor, last: bool) -> Tensor:
+    """One level of the pooling tree: rows x (R, C), level (T, ARITY) (the last level may be
+    wider) -> (T, C), each row the maximum of the rows its run names.
+
+    A level of ARITY columns is ARITY row gathers and an elementwise maximum, the same bits as
+    one gather of (T, ARITY, C) and a ReduceMax over its middle axis (max is exact): OpenVINO
+    runs the `occ-t` projector in 0.84x the time this way, onnxruntime's CPU kernels in about
+    the same (docs/performance.md). The last level, whose width is a dynamic axis, keeps the
+    gather-and-reduce form."""
+    if last:
+        return x[level].amax(1)
+    out = x.index_select(0, level[:, 0])
+    for k in range(1, ARITY):
+        out = torch.maximum(out, x.index_select(0, level[:, k]))
+    return out
 
 
 class DeployPointMLP(nn.Module):
@@ -111,8 +129,8 @@ class DeployProjector(nn.Module):
         for i, p in enumerate(PLANES):
             *levels, rows, cells = planes[i * per_plane : (i + 1) * per_plane]
             x, pooled = f, []
-            for level in levels:
-                x = x[level].amax(1)  # (T_l, C)
+            for depth, level in enumerate(levels, 1):
+                x = pool_level(x, level, depth == len(levels))  # (T_l, C)
                 pooled.append(x)
             table = torch.cat(pooled + [f.new_zeros(1, f.shape[1])])  # (sum T_l + 1, C)
             grouped = table[rows].flatten(1)  # (M, K * C), group-major, >= 0
