@@ -23,12 +23,13 @@ import time
 
 import numpy as np
 
+from pointocc_export.parity import compare
 from pointocc_runtime import Pipeline, read_model_dir, read_points
 from pointocc_runtime.pipeline import projector_feed
 
 
 def max_rel(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-30))
+    return compare(a, b)["max_rel"]
 
 
 def main() -> int:
