@@ -21,15 +21,9 @@ import json
 import statistics
 import time
 
-import numpy as np
-
-from pointocc_export.parity import compare
 from pointocc_runtime import Pipeline, read_model_dir, read_points
 from pointocc_runtime.pipeline import projector_feed
-
-
-def max_rel(a: np.ndarray, b: np.ndarray) -> float:
-    return compare(a, b)["max_rel"]
+from pointocc_runtime.tune import max_rel
 
 
 def main() -> int:

@@ -91,6 +91,11 @@ MAX_TRIES = 4
 MEMORY_FRAMES = 2
 
 
+def max_rel(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| / max |b| (0 when bitwise equal; b the reference)."""
+    return float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-30)) if b.size else 0.0
+
+
 def frame_feeds(pipeline: Any, points: np.ndarray) -> dict[str, tuple[list[dict], int]]:
     """{graph: (the feeds of the calls timed, how many times they repeat per frame)} from one CPU
     run of the frame, of the graphs it runs: the projector, or every call of the split
@@ -233,10 +238,7 @@ def time_graph(
             if k not in rel:
                 # a copy: onnxruntime's outputs can hold the session's memory arena
                 ref = [a.copy() for a in first] if ref is None else ref
-                rel[k] = max(
-                    float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-30))
-                    for a, b in zip(first, ref)
-                )
+                rel[k] = max(max_rel(a, b) for a, b in zip(first, ref))
             del first
             t0 = time.perf_counter()
             for f in calls:
