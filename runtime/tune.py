@@ -17,7 +17,11 @@ combinations of per-graph candidates by their frame time, each graph's candidate
 - exact where it runs fp32: max_rel against the CPU provider <= `EXACT_MAX_REL` (reduced
   precisions are judged by their labels end to end, `pointocc parity`, not per graph);
 - faster than the CPU provider by `MIN_GAIN` (a smaller gain is timing noise; the CPU provider
-  is the default and the reference).
+  is the default and the reference);
+- the same at one intra-op thread as at the thread count tuned for, bitwise
+  (`THREADS_MAX_REL`), at every precision: the CPU provider is, and `pointocc parity` requires
+  identical labels at 1 and 2 threads. OpenVINO's fp32 projector on one AVX2 CPU differs by
+  6e-7 between them, which moves 13 of `occ-t`'s 10.5M labels.
 
 `tune` runs the fastest combination through the whole pipeline in a child process, twice over
 the frame (a stream's steady state: the sessions hold what their first run allocated), and keeps
@@ -65,11 +69,14 @@ from .session import GraphSession
 
 PLACEMENT_FILE = "placement.json"
 FORMAT = "pointocc-placement"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: each candidate's threads_rel, and the rule that uses it
 #: A graph on another provider at fp32 must match the CPU provider's output to this, relative to
 #: its largest value: the exact bound of the parity check (`pointocc parity`), which measures
 #: the CPU provider itself within about 1e-6 of PyTorch.
 EXACT_MAX_REL = 1e-4
+#: A candidate's outputs at one intra-op thread against its outputs at the thread count tuned
+#: for, max_rel: any difference can move a label (see the module doc), so none is allowed.
+THREADS_MAX_REL = 0.0
 #: Speed-up over the CPU provider a candidate needs to replace it: a smaller one is within the
 #: spread of medians on a shared machine, and not worth a second provider's start-up.
 MIN_GAIN = 1.05
@@ -215,43 +222,58 @@ def time_graph(
     threads: int | None,
     repeat: int = 1,
 ) -> dict[str, dict]:
-    """{"provider:precision": {median_ms, speedup, max_rel, form}} of `graph` run on `calls`
-    (`repeat` times per frame) by each placement, `placements[0]` the reference.
+    """{"provider:precision": {median_ms, speedup, max_rel, threads_rel, form}} of `graph` run
+    on `calls` (`repeat` times per frame) by each placement, `placements[0]` the reference.
 
     Each of the `runs` rounds opens every candidate in turn, runs the calls once to warm it
     (its arenas and pools allocated), times a second pass and closes it: the candidates
     alternate, so they see the same machine state, and only one session is open at a time, so
     measuring takes no more memory than the heaviest candidate alone. The first round compares
-    each candidate's outputs of the first call with the reference's."""
+    each candidate's outputs of the first call with the reference's (max_rel) and, after
+    closing it, with its own at one intra-op thread (threads_rel; None where `threads` is 1)."""
     from .pipeline import ARENA
 
     forms = {_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
     times: dict[str, list[float]] = {_name(p): [] for p in placements}
     rel: dict[str, float] = {}
+    threads_rel: dict[str, float | None] = {}
     ref: list[np.ndarray] | None = None
+
+    def open_session(p: Placement, n: int | None) -> GraphSession:
+        path = model.graph_path(graph, forms[_name(p)])
+        return GraphSession(path, model.contracts[graph], n, p, ARENA[graph])
+
     for _ in range(runs):
         for p in placements:
             k = _name(p)
-            path = model.graph_path(graph, forms[k])
-            session = GraphSession(path, model.contracts[graph], threads, p, ARENA[graph])
-            first = [session.run(f) for f in calls][0]  # the warm-up pass
-            if k not in rel:
-                # a copy: onnxruntime's outputs can hold the session's memory arena
-                ref = [a.copy() for a in first] if ref is None else ref
-                rel[k] = max(max_rel(a, b) for a, b in zip(first, ref))
-            del first
+            session = open_session(p, threads)
+            # a copy: onnxruntime's outputs can hold the session's memory arena
+            first = [a.copy() for a in [session.run(f) for f in calls][0]]  # the warm-up pass
             t0 = time.perf_counter()
             for f in calls:
                 session.run(f)
             times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
             del session
+            if k not in rel:
+                ref = first if ref is None else ref
+                rel[k] = max(max_rel(a, b) for a, b in zip(first, ref))
+                one = None if threads == 1 else open_session(p, 1)
+                threads_rel[k] = None if one is None else _one_thread_rel(one, calls[0], first)
+                del one
+            del first
     row = {
-        k: {"median_ms": statistics.median(t), "max_rel": rel[k], "form": forms[k]}
+        k: {"median_ms": statistics.median(t), "max_rel": rel[k], "threads_rel": threads_rel[k],
+            "form": forms[k]}
         for k, t in times.items()
-    }
+    }  # fmt: skip
     for k in row:
         row[k]["speedup"] = row[_name(placements[0])]["median_ms"] / row[k]["median_ms"]
     return row
+
+
+def _one_thread_rel(session: GraphSession, feed: dict, outputs: list[np.ndarray]) -> float:
+    """max_rel of `session`'s outputs of `feed` against `outputs`."""
+    return max(max_rel(a, b) for a, b in zip(session.run(feed), outputs))
 
 
 def _save_calls(path: Path, calls: list[dict[str, np.ndarray]]) -> None:
@@ -362,9 +384,9 @@ def choose(
 ) -> tuple[dict[str, str], dict[str, dict[str, str]]]:
     """({graph: "provider:precision"}, {graph: {candidate: verdict}}) for runs at `precision`
     (see the module doc): of the combinations of each graph's candidates at fp32 or at
-    `precision` that keep the exact bound and the gain, the one with the fastest frame that is
-    not in `refused` (combinations whose memory broke the bound); the CPU provider everywhere
-    when none is left."""
+    `precision` that keep the exact and thread bounds and the gain, the one with the fastest
+    frame that is not in `refused` (combinations whose memory broke the bound); the CPU
+    provider everywhere when none is left."""
     why: dict[str, dict[str, str]] = {}
     options: dict[str, list[str]] = {}
     for graph, row in measured.items():
@@ -375,6 +397,8 @@ def choose(
                 continue
             if prec == "fp32" and m["max_rel"] > EXACT_MAX_REL:
                 why[graph][k] = f"not exact: max_rel {m['max_rel']:.1e} > {EXACT_MAX_REL:g}"
+            elif (m.get("threads_rel") or 0.0) > THREADS_MAX_REL:
+                why[graph][k] = f"differs at 1 thread: max_rel {m['threads_rel']:.1e}"
             elif m["speedup"] < min_gain:
                 why[graph][k] = f"{m['speedup']:.2f}x, under {min_gain:g}x"
             else:
@@ -470,6 +494,7 @@ def tune(
         },
         "bounds": {
             "exact_max_rel": EXACT_MAX_REL,
+            "threads_max_rel": THREADS_MAX_REL,
             "min_gain": MIN_GAIN,
             "max_extra_mb": max_extra_mb,
             "memory_frames": MEMORY_FRAMES,

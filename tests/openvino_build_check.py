@@ -83,8 +83,28 @@ def main(seg_dir: str, occ_dir: str) -> int:
     grid = occ.occupancy(points)
     assert grid.shape == ref_grid.shape and (grid == ref_grid).mean() > 0.9999
 
-    # the measured placement: every graph measured on both providers, every fp32 choice exact,
-    # and the pipeline it places holds the providers the file names
+    # every graph on OpenVINO computes the same at 1 and 2 threads, bitwise, as the CPU
+    # provider does: the projector whole and split (chunks of 4,096 points), the backbone and
+    # the grid head (`pointocc parity` asks the same labels at both)
+    for chunk in (None, 4096):
+        one, two = (
+            Pipeline.from_dir(occ_dir, threads=t, provider="*=openvino", point_chunk=chunk)
+            for t in (1, 2)
+        )
+        prepared = two.prepare(points)
+        assert (two.split_chunk(prepared.num_points) is None) == (chunk is None), chunk
+        planes = two.project(prepared)
+        for p, a, b in zip(("hw", "wd", "dh"), one.project(prepared), planes):
+            assert np.array_equal(a, b), (chunk, p, rel(a, b))
+    tpv = two.encode(planes)
+    for k, a in one.encode(planes).items():
+        assert np.array_equal(a, tpv[k]), (k, rel(a, tpv[k]))
+    assert np.array_equal(one.grid_logits(tpv), two.grid_logits(tpv))
+    del one, two
+
+    # the measured placement: every graph measured on both providers, every fp32 choice exact
+    # and the same at 1 thread as at the 2 it was tuned for, and the pipeline it places holds
+    # the providers the file names
     from pointocc_runtime.tune import EXACT_MAX_REL, MAX_EXTRA_MB, tune
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,6 +113,7 @@ def main(seg_dir: str, occ_dir: str) -> int:
         for graph, measured in doc["graphs"].items():
             assert {"cpu:fp32", "openvino:fp32"} <= set(measured), (graph, list(measured))
             assert measured["openvino:fp32"]["max_rel"] <= EXACT_MAX_REL, (graph, measured)
+            assert all(m["threads_rel"] == 0 for m in measured.values()), (graph, measured)
         assert ("bf16" in doc["placements"]) == (providers.cpu_bf16() is not False), doc
         for precision, frame in doc["frames"].items():  # measured, and within the bound
             assert 0 < frame["peak_mb"] <= doc["cpu_peak_mb"] + MAX_EXTRA_MB, (precision, frame)

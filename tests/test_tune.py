@@ -30,8 +30,15 @@ from pointocc_runtime.tune import (
 )
 
 
-def row(ms: float, rel: float) -> dict:
-    return {"median_ms": ms, "max_rel": rel}
+def row(ms: float, rel: float, threads_rel: float | None = None) -> dict:
+    return {"median_ms": ms, "max_rel": rel, "threads_rel": threads_rel}
+
+
+def with_speedups(measured: dict) -> dict:
+    for graph_row in measured.values():
+        for m in graph_row.values():
+            m["speedup"] = graph_row["cpu:fp32"]["median_ms"] / m["median_ms"]
+    return measured
 
 
 #: A measurement shaped like OpenVINO's on `occ`: each graph shows one rule.
@@ -48,9 +55,7 @@ MEASURED = {
     "grid_head": {"cpu:fp32": row(100, 0), "openvino:fp32": row(50, 5e-4),
                   "openvino:bf16": row(40, 1e-2)},
 }  # fmt: skip
-for graph_row in MEASURED.values():
-    for m in graph_row.values():
-        m["speedup"] = graph_row["cpu:fp32"]["median_ms"] / m["median_ms"]
+with_speedups(MEASURED)
 CPU = dict.fromkeys(MEASURED, "cpu:fp32")
 OV = "openvino:fp32"
 
@@ -70,6 +75,27 @@ def test_choose_takes_the_fastest_frame_of_exact_candidates_that_gain():
     assert choose(MEASURED, "fp32", refused=everything)[0] == CPU
     # a gain bound above every speed-up leaves the CPU provider everywhere
     assert choose(MEASURED, "bf16", min_gain=5)[0] == CPU
+
+
+def test_choose_refuses_a_candidate_that_is_not_the_same_at_one_thread():
+    # OpenVINO's fp32 projector on an AVX2 CPU: 6e-7 between 1 and 2 threads, enough to move labels
+    measured = with_speedups({
+        "projector": {"cpu:fp32": row(100, 0, 0.0), "openvino:fp32": row(60, 3e-6, 6e-7),
+                      "openvino:bf16": row(30, 2e-2, 1e-3)},
+        "backbone": {"cpu:fp32": row(400, 0, 0.0), "openvino:fp32": row(300, 3e-6, 0.0),
+                     "openvino:bf16": row(100, 2e-2, 0.0)},
+    })  # fmt: skip
+    fp32, why = choose(measured, "fp32")
+    assert fp32 == {"projector": "cpu:fp32", "backbone": OV}
+    assert why["projector"][OV] == "differs at 1 thread: max_rel 6.0e-07"
+    # held at every precision: parity asks the same labels at 1 and 2 threads of bf16 too
+    bf16, why = choose(measured, "bf16")
+    assert bf16 == {"projector": "cpu:fp32", "backbone": "openvino:bf16"}
+    assert why["projector"]["openvino:bf16"] == "differs at 1 thread: max_rel 1.0e-03"
+    # tuned at one thread there is nothing to compare (None), and nothing is refused for it
+    for m in measured["projector"].values():
+        m["threads_rel"] = None
+    assert choose(measured, "fp32")[0] == {"projector": OV, "backbone": OV}
 
 
 def test_settle_measures_the_fastest_frames_until_one_keeps_the_memory_bound():
@@ -110,11 +136,14 @@ def test_time_graph_alternates_its_candidates_with_one_session_open_at_a_time(
     class Stand:
         def __init__(self, path, contract, threads, placement, arena):
             self.name = f"{placement.provider}:{placement.precision}"
+            self.threads = threads
             live.append(self.name)
-            events.append(("open", self.name, len(live)))
+            events.append(("open", self.name, len(live), threads))
 
         def run(self, feed):
-            return [feed["x"] * scale[self.name]]
+            # OpenVINO's fp32 stand-in rounds differently at two threads
+            wobble = 1 + 1e-7 * (self.threads == 2 and self.name == "openvino:fp32")
+            return [feed["x"] * scale[self.name] * wobble]
 
         def __del__(self):
             live.remove(self.name)
@@ -123,12 +152,22 @@ def test_time_graph_alternates_its_candidates_with_one_session_open_at_a_time(
     placements = [Placement(*k.split(":")) for k in scale]
     calls = [{"x": np.array([1.0, -4.0, 2.0])}, {"x": np.array([3.0])}]
     row = time_graph(model, "backbone", calls, placements, runs=3, threads=1, repeat=2)
-    assert events == [("open", k, 1) for _ in range(3) for k in scale]  # one at a time, in turn
+    assert events == [("open", k, 1, 1) for _ in range(3) for k in scale]  # one at a time, in turn
     assert live == []  # every session closed
     assert row["cpu:fp32"]["max_rel"] == 0 and row["cpu:fp32"]["speedup"] == 1
     assert row["openvino:fp32"]["max_rel"] == pytest.approx(3e-6, rel=1e-6)
     assert row["openvino:bf16"]["max_rel"] == pytest.approx(1e-2, rel=1e-6)
     assert all(m["median_ms"] > 0 and m["form"] is None for m in row.values())
+    assert all(m["threads_rel"] is None for m in row.values())  # tuned at 1 thread: no check
+
+    # tuned at 2 threads: the first round opens each candidate again at 1 thread, after closing
+    # it, and compares the first call's outputs
+    events.clear()
+    row = time_graph(model, "backbone", calls, placements, runs=2, threads=2)
+    first = [e for k in scale for e in (("open", k, 1, 2), ("open", k, 1, 1))]
+    assert events == first + [("open", k, 1, 2) for k in scale] and live == []
+    assert row["openvino:fp32"]["threads_rel"] == pytest.approx(1e-7, rel=1e-3)
+    assert row["cpu:fp32"]["threads_rel"] == row["openvino:bf16"]["threads_rel"] == 0
 
     # the calls reach the child that times them as they were: dtypes, shapes, order
     saved = [

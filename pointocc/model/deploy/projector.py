@@ -7,8 +7,9 @@ What changes against the faithful projector (docs/graphs.md, "Projector"):
 - The point MLP (`DeployPointMLP`) takes the same two-level batch statistics as
   `projector.BatchStatNorm` without slicing: the points are padded to whole blocks of
   STAT_BLOCK rows with copies of the first one, kept out of every sum by a 0/1 mask in a batched
-  product; a Linear followed by batch normalisation outputs centred rows directly (its bias
-  becomes -mean(input) @ W^T), and the normalisation is one BatchNormalization with mean 0.
+  product (`padded_sum`); a Linear followed by batch normalisation outputs centred rows
+  directly (its bias becomes -mean(input) @ W^T), and the normalisation is one
+  BatchNormalization with mean 0.
 - The plane MLPs and the empty-cell constant are the faithful module's own (`dense_plane`).
 
 Proved by tests/test_deploy.py: `test_pool_tree_equals_scatter_max_bitwise`,
@@ -36,13 +37,32 @@ def block_pad(n: int) -> int:
     return (n + STAT_BLOCK - 1) // STAT_BLOCK * STAT_BLOCK - n
 
 
+def block_padded(x: Tensor) -> tuple[Tensor, Tensor]:
+    """x (N, C) -> (x padded to whole STAT_BLOCK blocks with copies of row 0 (N + pad, C), its
+    mask (blocks, MASK_ROWS, STAT_BLOCK) for `padded_sum`: 1 on the real rows, 0 on the padding,
+    each block's row repeated)."""
+    n = x.shape[0]
+    pad = block_pad(n)
+    x = torch.cat([x, x[:1].expand(pad, x.shape[1])])  # (N + pad, C)
+    mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
+    return x, mask.expand(-1, MASK_ROWS, -1)
+
+
+#: Rows of the mask of `padded_sum`'s product, all the same. With one row, OpenVINO 2025.4 (the
+#: build of onnxruntime-openvino 1.24) on an AVX2 CPU computes the (1 x block) @ (block x C)
+#: products differently at 1 and 2 threads, 6.6e-7 apart, enough to move labels; with two it
+#: is bitwise the same at both, and neither OpenVINO nor onnxruntime's CPU kernels take
+#: measurably longer over the projector (docs/performance.md).
+MASK_ROWS = 2
+
+
 def padded_sum(x: Tensor, mask: Tensor) -> Tensor:
     """Column sums of the real rows of x (N + pad, C), N + pad a multiple of STAT_BLOCK, with
-    mask (blocks, 1, STAT_BLOCK) 1 on real rows and 0 on the padding: the two-level sums of
-    `projector.batch_mean` (block sums as one batched (1 x block) @ (block x C) product, then
+    `block_padded`'s mask (blocks, MASK_ROWS, STAT_BLOCK): the two-level sums of
+    `projector.batch_mean` (block sums as one batched (rows x block) @ (block x C) product, then
     their sum), the padding multiplied by zero."""
-    blocks = mask @ x.reshape(mask.shape[0], STAT_BLOCK, x.shape[1])  # (blocks, 1, C)
-    return blocks.sum(0)[0]  # (C,)
+    blocks = mask @ x.reshape(mask.shape[0], STAT_BLOCK, x.shape[1])  # (blocks, MASK_ROWS, C)
+    return blocks[:, 0].sum(0)  # (C,)
 
 
 def pool_level(x: Tensor, level: Tensor, last: bool) -> Tensor:
@@ -93,9 +113,7 @@ class DeployPointMLP(nn.Module):
         """(N, F) -> (N + pad, C), N >= 2; rows from N on are the padding (row 0's copies),
         which the pooling never reads."""
         n = features.shape[0]
-        pad = block_pad(n)
-        x = torch.cat([features, features[:1].expand(pad, features.shape[1])])  # (N + pad, F)
-        mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
+        x, mask = block_padded(features)  # (N + pad, F)
         for layer, norm in self.steps:
             if isinstance(layer, BatchStatNorm):
                 mean = padded_sum(x, mask) / n
@@ -138,4 +156,4 @@ class DeployProjector(nn.Module):
         return tuple(out)
 
 
-__all__ = ["DeployPointMLP", "DeployProjector", "padded_sum"]
+__all__ = ["DeployPointMLP", "DeployProjector", "block_padded", "padded_sum"]

@@ -31,8 +31,8 @@ from torch import Tensor, nn
 
 from pointocc_runtime.config import PLANES
 
-from ..projector import STAT_BLOCK, BatchStatNorm, Projector
-from .projector import block_pad, padded_sum
+from ..projector import BatchStatNorm, Projector
+from .projector import block_padded, padded_sum
 
 
 def norm_widths(mlp: nn.Sequential) -> tuple[int, ...]:
@@ -41,13 +41,11 @@ def norm_widths(mlp: nn.Sequential) -> tuple[int, ...]:
 
 
 def chunk_moments(x: Tensor, n: int) -> tuple[Tensor, Tensor]:
-    """(mean (C,), sum of squared deviations from it (C,)) over the first n rows of x (R, C).
+    """(mean (C,), sum of squared deviations from it (C,)) over the rows of x (n, C).
 
     The rows are padded to whole STAT_BLOCK blocks with copies of row 0, kept out of the sums
     by a 0/1 mask: the two-level sums of the whole-sweep projector (`padded_sum`)."""
-    pad = block_pad(n)
-    x = torch.cat([x, x[:1].expand(pad, x.shape[1])])  # (n + pad, C)
-    mask = (torch.arange(n + pad) < n).to(x.dtype).reshape(-1, 1, STAT_BLOCK)
+    x, mask = block_padded(x)  # (n + pad, C)
     mean = padded_sum(x, mask) / n
     centred = x - mean
     return mean, padded_sum(centred * centred, mask)
