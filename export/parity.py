@@ -8,12 +8,14 @@ For every output: max_abs = max |a - b|, max_rel = max |a - b| / max |b|
 (b the PyTorch tensor), cosine of the flattened tensors; a graph reports its worst output.
 End to end, the ONNX pipeline runs from the raw points on its own and its labels are compared
 with PyTorch's. `deterministic`: repeated onnxruntime runs give bitwise identical logits.
-`threads_equal`: 1 and 2 intra-op threads give identical labels and logits within 1e-6 max_rel.
+`threads_equal`: 1 and 2 intra-op threads give identical labels and logits within 1e-6 max_rel;
+where they do not, `threads` names the graphs that differ (each graph's outputs at 1 and 2
+threads on PyTorch's inputs, max_rel).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -144,54 +146,77 @@ def run_pipeline(pipeline: Pipeline, points: np.ndarray) -> tuple[np.ndarray, np
     return labels, coarse
 
 
-def graph_parity(pipeline: Pipeline, ref: dict[str, Any]) -> dict[str, Any]:
-    """Per-graph differences, each graph fed PyTorch's own inputs; and `rewrite`: the deployed
-    modules' logits in PyTorch against the faithful model's."""
+def graph_outputs(pipeline: Pipeline, ref: dict[str, Any]) -> Iterator[tuple[str, Any, Any]]:
+    """(graph.output, the ONNX graph's output, PyTorch's) for every output of every graph the
+    pipeline runs, each graph fed PyTorch's own inputs: the projector, the backbone, every form
+    of the heads on the same provider, the split projector's graphs (their first chunk) and,
+    as "split.hw" etc., the split projector's planes (PyTorch's whole-sweep planes the
+    reference). One output is computed at a time."""
     s = pipeline.sessions
-    outputs: dict[str, dict[str, float]] = {}
-    proj = s["projector"].run(ref["feed"])
-    for p, a, b in zip(PLANES, proj, ref["planes"]):
-        outputs[f"projector.{p}"] = compare(a, b)
+    for p, a, b in zip(PLANES, s["projector"].run(ref["feed"]), ref["planes"]):
+        yield f"projector.{p}", a, b
     rows = s["backbone"].run(dict(zip(PLANES, ref["planes"])))
     for a, (name, b) in zip(rows, ref["rows"].items()):
-        outputs[f"backbone.{name}"] = compare(a, b)
-    names = ["projector", "backbone"]
-    heads = {
-        "head": lambda: compare(
-            pipeline.query(ref["rows"], ref["prepared"].queries), ref["point_deployed"]
-        ),
-    }
-    rewrite = [compare(ref["point_deployed"], ref["point_logits"])]
+        yield f"backbone.{name}", a, b
+    del rows
+    heads = {"head": lambda: pipeline.query(ref["rows"], ref["prepared"].queries)}
     if pipeline.config.task == "occ":
-        heads["grid_head"] = lambda: compare(
-            pipeline.grid_logits(ref["rows"]), ref["grid_deployed"]
-        )
-        rewrite.append(compare(ref["grid_deployed"], ref["logits"]))
-    for g, measure in heads.items():  # every form the directory holds, on the same provider
+        heads["grid_head"] = lambda: pipeline.grid_logits(ref["rows"])
+    want = {"head": "point_deployed", "grid_head": "grid_deployed"}
+    for g, run in heads.items():  # every form the directory holds, on the same provider
         chosen = pipeline.forms.get(g)
         for form in (None, *pipeline.model.forms.get(g, ())):
             pipeline.use_form(g, form)
-            outputs[f"{form_key(g, form)}.logits"] = measure()
-            names.append(form_key(g, form))
+            yield f"{form_key(g, form)}.logits", run(), ref[want[g]]
         pipeline.use_form(g, chosen)
-    split = []
     if pipeline.model.split:
         for g, feed in ref["split"]["feeds"].items():
             got = pipeline.run_graph(g, feed)
             contract = pipeline.model.contracts[g]
             for spec, a, b in zip(contract.outputs, got, ref["split"]["outputs"][g]):
-                outputs[f"{g}.{spec.name}"] = compare(a, b)
-            names.append(g)
+                yield f"{g}.{spec.name}", a, b
         prepared = ref["prepared"]
         chunk = split_chunk(prepared.num_points)
         got = split_planes(pipeline.run_graph, prepared, pipeline.config, chunk)
-        split = [compare(a, b) for a, b in zip(got, ref["planes"])]
-    # outputs are named graph.output ("grid_head.native.logits": graph grid_head.native)
-    graphs = {g: worst([v for k, v in outputs.items() if k.rsplit(".", 1)[0] == g]) for g in names}
+        for p, a, b in zip(PLANES, got, ref["planes"]):
+            yield f"split.{p}", a, b
+
+
+def _graph_of(output: str) -> str:
+    """The graph (form) of an output's name: "grid_head.native.logits" -> "grid_head.native"."""
+    return output.rsplit(".", 1)[0]
+
+
+def graph_parity(pipeline: Pipeline, ref: dict[str, Any]) -> dict[str, Any]:
+    """Per-graph differences, each graph fed PyTorch's own inputs (`graph_outputs`); and
+    `rewrite`: the deployed modules' logits in PyTorch against the faithful model's."""
+    outputs: dict[str, dict[str, float]] = {}
+    split = []
+    for name, a, b in graph_outputs(pipeline, ref):
+        if name.startswith("split."):  # against the whole-sweep projector's, in PyTorch
+            split.append(compare(a, b))
+        else:
+            outputs[name] = compare(a, b)
+    rewrite = [compare(ref["point_deployed"], ref["point_logits"])]
+    if pipeline.config.task == "occ":
+        rewrite.append(compare(ref["grid_deployed"], ref["logits"]))
+    names = dict.fromkeys(_graph_of(k) for k in outputs)  # in order, once each
+    graphs = {g: worst([v for k, v in outputs.items() if _graph_of(k) == g]) for g in names}
     doc = {"graphs": graphs, "outputs": outputs, "rewrite": worst(rewrite)}
-    if split:  # the split projector's planes against the whole-sweep projector's, in PyTorch
+    if split:
         doc["split_projector"] = worst(split)
     return doc
+
+
+def thread_differences(one: Pipeline, two: Pipeline, ref: dict[str, Any]) -> dict[str, float]:
+    """{graph: max_rel of its outputs at one intra-op thread against two} on PyTorch's inputs
+    (`graph_outputs`), "split" the split projector's planes: which graph makes a run differ
+    between thread counts."""
+    diffs: dict[str, float] = {}
+    for (name, a, _), (_, b, _) in zip(graph_outputs(one, ref), graph_outputs(two, ref)):
+        g = _graph_of(name)
+        diffs[g] = max(diffs.get(g, 0.0), compare(a, b)["max_rel"])
+    return diffs
 
 
 def parity(
@@ -209,7 +234,8 @@ def parity(
 
     Returns:
         {"graphs": {graph: {"max_abs", "max_rel", "cosine"}}, "outputs": {graph.output: ...},
-         "label_agreement", "deterministic", "threads_equal", "points", "passed"}.
+         "label_agreement", "deterministic", "threads_equal", "points", "passed"}, and
+        "threads": {graph: max_rel at 1 against 2 threads} where threads_equal is False.
     """
     model.eval()
     two = Pipeline.from_dir(model_dir, threads=2, provider=provider, precision=precision)
@@ -236,6 +262,12 @@ def parity(
         np.array_equal(one_labels, labels)
         and compare(one_logits, logits)["max_rel"] <= THREADS_MAX_REL
     )
+    if not threads_equal:
+        log("which graphs differ between 1 and 2 threads ...")
+        two = Pipeline.from_dir(model_dir, threads=2, provider=provider, precision=precision)
+        doc["threads"] = thread_differences(one, two, ref)
+        del two
+    del one
     agreement = float((labels == ref["labels"]).mean())
     doc["end_to_end"] = compare(logits, ref["logits"])
     model_precision = two_model.precision
@@ -287,6 +319,13 @@ def format_parity(doc: dict[str, Any]) -> str:
         s = doc[name]
         lines.append(f"{name:<30} {s['max_abs']:>10.2e} {s['max_rel']:>10.2e} {s['cosine']:>12.9f}")
     lines.append("")
+    differ = {g: r for g, r in doc.get("threads", {}).items() if r > 0}
+    if differ:
+        lines.append(
+            "not the same at 1 and 2 threads (max_rel): "
+            + ", ".join(f"{g} {r:.1e}" for g, r in differ.items())
+            + "; place these graphs on cpu, or let `pointocc tune` choose (it refuses them)"
+        )
     lines.append(
         f"label agreement {doc['label_agreement'] * 100:.4f}%   deterministic "
         f"{doc['deterministic']}   threads_equal {doc['threads_equal']}   "

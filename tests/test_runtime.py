@@ -111,6 +111,36 @@ def test_parity_on_a_generated_sweep(exported, name):
     assert doc["passed"] is True
 
 
+def test_parity_names_the_graph_that_differs_between_thread_counts(exported, monkeypatch):
+    """A backbone whose outputs move by 1e-5 at one thread (as OpenVINO's projector once did by
+    6e-7 on one CPU) fails threads_equal, and the report names it, and it alone: every other
+    graph on the CPU provider is bitwise the same at 1 and 2 threads."""
+    from pointocc_export.parity import format_parity
+    from pointocc_runtime.session import GraphSession
+
+    init, run = GraphSession.__init__, GraphSession.run
+
+    def init_recording(self, path, contract, threads=None, *args, **kwargs):
+        init(self, path, contract, threads, *args, **kwargs)
+        self.threads = threads
+
+    def run_wobbling(self, feed):
+        out = run(self, feed)
+        one = self.threads == 1 and self.contract.name == "backbone"
+        return [x * np.float32(1 + 1e-5) for x in out] if one else out
+
+    monkeypatch.setattr(GraphSession, "__init__", init_recording)
+    monkeypatch.setattr(GraphSession, "run", run_wobbling)
+    path, model = exported("nano-occ")
+    doc = parity(model, path, toy_sweep(6000, seed=7), repeats=1)
+    assert doc["threads_equal"] is False and doc["passed"] is False
+    assert doc["threads"]["backbone"] == pytest.approx(1e-5, rel=1e-2)
+    others = {g: r for g, r in doc["threads"].items() if g != "backbone"}
+    assert {"projector", "grid_head", "grid_head.native", "head", "point_stats0"} <= set(others)
+    assert all(r == 0 for r in others.values()), others
+    assert "not the same at 1 and 2 threads (max_rel): backbone 1.0e-05;" in format_parity(doc)
+
+
 @pytest.mark.parametrize("name, scan", [("nano-seg", "real_keyframe"), ("nano-occ", "real_sweeps")])
 def test_parity_on_real_scans(exported, request, name, scan):
     """A real nuScenes key frame (34,688 points) and 10-sweep cloud (271,156 points)."""
