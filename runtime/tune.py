@@ -223,7 +223,8 @@ def time_graph(
     repeat: int = 1,
 ) -> dict[str, dict]:
     """{"provider:precision": {median_ms, speedup, max_rel, threads_rel, form}} of `graph` run
-    on `calls` (`repeat` times per frame) by each placement, `placements[0]` the reference.
+    on `calls` (`repeat` times per frame) by each placement, `placements[0]` the reference
+    (speedup: `round_speedup` against it).
 
     Each of the `runs` rounds opens every candidate in turn, runs the calls once to warm it
     (its arenas and pools allocated), times a second pass and closes it: the candidates
@@ -267,8 +268,15 @@ def time_graph(
         for k, t in times.items()
     }  # fmt: skip
     for k in row:
-        row[k]["speedup"] = row[_name(placements[0])]["median_ms"] / row[k]["median_ms"]
+        row[k]["speedup"] = round_speedup(times[_name(placements[0])], times[k])
     return row
+
+
+def round_speedup(reference: list[float], candidate: list[float]) -> float:
+    """The median over rounds of the reference's time divided by the candidate's in the same
+    round: a shared machine's speed drifts by tens of percent within minutes, which a ratio of
+    the two medians takes in and a ratio within one round, both timed back to back, does not."""
+    return statistics.median(r / c for r, c in zip(reference, candidate, strict=True))
 
 
 def _one_thread_rel(session: GraphSession, feed: dict, outputs: list[np.ndarray]) -> float:

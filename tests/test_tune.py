@@ -24,6 +24,7 @@ from pointocc_runtime.tune import (
     _save_calls,
     choose,
     load_tuned,
+    round_speedup,
     settle,
     time_graph,
     tune,
@@ -96,6 +97,16 @@ def test_choose_refuses_a_candidate_that_is_not_the_same_at_one_thread():
     for m in measured["projector"].values():
         m["threads_rel"] = None
     assert choose(measured, "fp32")[0] == {"projector": OV, "backbone": OV}
+
+
+def test_the_speed_up_is_taken_within_each_round():
+    # the machine is three times slower from the second round on, but for the candidate's last
+    # run: within its rounds the candidate is 1.11x faster twice; the medians' ratio, 300 / 100,
+    # would credit it with 3x
+    assert round_speedup([100, 300, 300], [90, 270, 100]) == pytest.approx(100 / 90)
+    assert round_speedup([50, 60, 70], [100, 40, 70]) == 1.0  # the middle ratio of 0.5, 1.5, 1
+    with pytest.raises(ValueError):
+        round_speedup([1.0, 2.0], [1.0])
 
 
 def test_settle_measures_the_fastest_frames_until_one_keeps_the_memory_bound():
