@@ -248,14 +248,16 @@ def time_graph(
         for p in placements:
             k = _name(p)
             session = open_session(p, threads)
-            # a copy: onnxruntime's outputs can hold the session's memory arena
-            first = [a.copy() for a in [session.run(f) for f in calls][0]]  # the warm-up pass
+            warm = [session.run(f) for f in calls][0]  # the warm-up pass
+            # the first round's, copied: onnxruntime's outputs can hold the session's arena
+            first = [a.copy() for a in warm] if k not in rel else None
+            del warm
             t0 = time.perf_counter()
             for f in calls:
                 session.run(f)
             times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
             del session
-            if k not in rel:
+            if first is not None:
                 ref = first if ref is None else ref
                 rel[k] = max(max_rel(a, b) for a, b in zip(first, ref))
                 one = None if threads == 1 else open_session(p, 1)
