@@ -9,9 +9,11 @@ fp32, OpenVINO fp32, OpenVINO bf16, or whatever `--placements` names), each in t
 graph it runs in a pipeline (`FORM`: the heads' one-Softplus form on OpenVINO), run it
 alternately, so they see the same machine state, one session open at a time. The point head is
 timed on one full chunk and scaled to the frame's number of calls, the grid head on all of a
-frame's calls. Reports the median ms per frame, the ratio to the first placement and the
-largest difference from its output (of the first call) relative to its largest value. This is
-the measurement behind `pointocc_runtime.providers.PREFERRED`.
+frame's calls. Reports the median ms per frame, the median over rounds of the first
+placement's time over its own in the same round, and the largest difference from the first
+placement's output (of the first call) relative to its largest value; with `--json`, also that
+of its own output at one thread (`threads_rel`). This is the measurement behind
+`pointocc_runtime.providers.PREFERRED`.
 """
 
 from __future__ import annotations
