@@ -5,8 +5,6 @@ nano-seg is exported once through the command line itself and serves the segment
 nano-occ comes from the session fixture `exported`.
 """
 
-import contextlib
-import io
 import json
 import re
 import resource
@@ -17,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_cli as run_main
 from conftest import shared_file
 
 from pointocc.cli import main
@@ -64,14 +63,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # -- helpers and fixtures ------------------------------------------------------------------------
-
-
-def run_main(argv: list[str]) -> tuple[int, str, str]:
-    """main(argv) with its stdout and stderr captured: (exit code, stdout, stderr)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def run_json(capsys, argv: list) -> dict:
@@ -396,14 +387,13 @@ def test_resampled_clouds_have_the_asked_size_and_no_repeated_point():
 
 
 def test_int8_export_quantises_only_the_backbone_and_passes_its_own_bar(
-    sweep_file, tmp_path, capsys
+    int8_reexport, sweep_file, capsys
 ):
     """--precision int8: the backbone's MatMuls become MatMulInteger (standard operators), the
     other graphs are untouched; parity reports the precision and passes on labels >= 99%."""
     import onnx
 
-    out = tmp_path / "int8"
-    rc, _, err = run_main(["export", "--config", "nano-seg", "--precision", "int8", "--out", out])
+    out, rc, err = int8_reexport
     assert rc == 0, err
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["precision"] == "int8"
@@ -421,18 +411,19 @@ def test_int8_export_quantises_only_the_backbone_and_passes_its_own_bar(
     assert doc["passed"] == (doc["label_agreement"] >= 0.99 and doc["deterministic"])
 
 
-def test_eval_of_a_model_directory_equals_eval_of_its_checkpoint(tmp_path, capsys):
+def test_eval_of_a_model_directory_equals_eval_of_its_checkpoint(seg_dir, tmp_path, capsys):
     """`eval --model DIR` scores the ONNX pipeline exactly like `eval --checkpoint` scores the
-    PyTorch model it was exported from (same labels up to float rounding on 2 scenes)."""
-    from pointocc.model import PointOcc, save_checkpoint
+    PyTorch model it was exported from (same labels up to float rounding on 2 scenes). DIR is
+    `export --config nano-seg`'s, of the seed-0 weights the checkpoint holds."""
+    from pointocc.model import save_checkpoint
+    from pointocc_export.weights import build_model
     from pointocc_runtime.config import get_config
 
-    torch = pytest.importorskip("torch")
-    torch.manual_seed(0)
+    model, weights = build_model(get_config("nano-seg"), None, seed=0)
+    assert read_model_dir(seg_dir).manifest["weights"]["fingerprint"] == weights["fingerprint"]
     ckpt = tmp_path / "model.pt"
-    save_checkpoint(PointOcc(get_config("nano-seg")), str(ckpt))
-    out = tmp_path / "dir"
-    assert run_main(["export", "--config", "nano-seg", "--checkpoint", ckpt, "--out", out])[0] == 0
+    save_checkpoint(model, str(ckpt))
+    out = seg_dir
     a = run_json(capsys, ["eval", "--checkpoint", ckpt, "--data", "synthetic:2", "--json"])
     b = run_json(capsys, ["eval", "--model", out, "--data", "synthetic:2", "--json"])
     assert a["task"] == b["task"] == "seg"

@@ -300,41 +300,36 @@ def test_interrupted_export_leaves_nothing_behind(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_reexport_replaces_an_earlier_model_directory(exported, tmp_path):
+def test_reexport_replaces_an_earlier_model_directory(int8_reexport, exported):
+    """An export over an earlier model directory (fp32) replaces it whole (int8): the manifest
+    and the graphs are the new export's, and nothing is left beside it."""
     src, _ = exported("nano-seg")
-    model, weights = build_model(get_config("nano-seg"), None, seed=1)
-    target = tmp_path / "model"
-    target.mkdir()
-    for f in src.iterdir():
-        (target / f.name).write_bytes(f.read_bytes())
-    export_model(model, target, weights=weights, log=lambda s: None)
-    assert read_model_dir(target).manifest["weights"]["seed"] == 1
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
+    target, rc, err = int8_reexport
+    assert rc == 0, err
+    before, after = read_model_dir(src).manifest, read_model_dir(target).manifest
+    assert (before["precision"], after["precision"]) == ("fp32", "int8")
+    assert after["graphs"]["backbone"]["sha256"] != before["graphs"]["backbone"]["sha256"]
+    assert sorted(p.name for p in target.iterdir()) == sorted(p.name for p in src.iterdir())
+    assert [p.name for p in target.parent.iterdir()] == ["model"]
 
 
-def test_static_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path):
-    dynamic_dir, model = exported("nano-seg")
-    _, weights = build_model(model.config, None, 0)
-    static_dir = tmp_path / "static"
-    export_model(model, static_dir, chunk=1000, static_head=True, weights=weights, log=print)
-    static = Pipeline.from_dir(static_dir)
+def test_static_head_pads_the_last_chunk_and_changes_no_label(exported, static_export):
+    dynamic_dir, _ = exported("nano-occ")
+    static, dynamic = Pipeline.from_dir(static_export), Pipeline.from_dir(dynamic_dir)
     assert static.model.contracts["head"].inputs[-1].shape == (1000, 9)
-    onx = onnx.load(str(static_dir / "head.onnx"))
+    onx = onnx.load(str(static_export / "head.onnx"))
     assert [d.dim_value for d in onx.graph.input[3].type.tensor_type.shape.dim] == [1000, 9]
-    points = toy_sweep(2500, seed=4)  # 2500 = 2 full chunks + a padded one
-    a_labels, a_logits = static.segment(points, return_logits=True)
-    b_labels, b_logits = Pipeline.from_dir(dynamic_dir).segment(points, return_logits=True)
-    assert np.array_equal(a_labels, b_labels)
-    assert compare(a_logits, b_logits)["max_rel"] < 1e-6
+    prepared = static.prepare(toy_sweep(2500, seed=4))  # 2500 = 2 full chunks + a padded one
+    a = static.query(static.tpv(prepared), prepared.queries)
+    b = dynamic.query(dynamic.tpv(prepared), prepared.queries)
+    assert a.shape == b.shape == (2500, 17)
+    assert np.array_equal(a.argmax(1), b.argmax(1))
+    assert compare(a, b)["max_rel"] < 1e-6
 
 
-def test_static_grid_head_pads_the_last_chunk_and_changes_no_label(exported, tmp_path):
+def test_static_grid_head_pads_the_last_chunk_and_changes_no_label(exported, static_export):
     dynamic_dir, model = exported("nano-occ")
-    _, weights = build_model(model.config, None, 0)
-    static_dir = tmp_path / "static"
-    # 128 x 128 = 16384 columns = 5 chunks of 3000 + a padded one
-    export_model(model, static_dir, grid_chunk=3000, static_head=True, weights=weights, log=print)
-    static = Pipeline.from_dir(static_dir)
+    static = Pipeline.from_dir(static_export)
     hw_rows, rows = row_bounds(model.config, 3000)  # the most rows any call of 3000 reads
     inputs = {s.name: s.shape for s in static.model.contracts["grid_head"].inputs}
     hidden, height = model.config.head_hidden, model.config.occ_size[2]  # 128, 16
