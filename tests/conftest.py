@@ -117,14 +117,15 @@ def exported(tmp_path_factory, request):
 
 
 @pytest.fixture(scope="session")
-def static_export(exported, tmp_path_factory) -> Path:
+def static_export(tmp_path_factory) -> Path:
     """nano-occ (seed 0) exported with static heads: 1000 queries a head call, 3000 columns a
     grid-head call. 128 x 128 = 16384 columns are 5 full grid calls and a padded one."""
     from pointocc_export.exporter import export_model
     from pointocc_export.weights import build_model
+    from pointocc_runtime.config import get_config
 
     def make(folder: Path) -> dict:
-        model, weights = build_model(exported("nano-occ")[1].config, None, 0)
+        model, weights = build_model(get_config("nano-occ"), None, 0)
         export_model(model, folder / "nano-occ", chunk=1000, grid_chunk=3000, static_head=True,
                      weights=weights, log=print)  # fmt: skip
         return weights

@@ -423,9 +423,8 @@ def test_eval_of_a_model_directory_equals_eval_of_its_checkpoint(seg_dir, tmp_pa
     assert read_model_dir(seg_dir).manifest["weights"]["fingerprint"] == weights["fingerprint"]
     ckpt = tmp_path / "model.pt"
     save_checkpoint(model, str(ckpt))
-    out = seg_dir
     a = run_json(capsys, ["eval", "--checkpoint", ckpt, "--data", "synthetic:2", "--json"])
-    b = run_json(capsys, ["eval", "--model", out, "--data", "synthetic:2", "--json"])
+    b = run_json(capsys, ["eval", "--model", seg_dir, "--data", "synthetic:2", "--json"])
     assert a["task"] == b["task"] == "seg"
     assert b["miou"] == pytest.approx(a["miou"], abs=1e-3)
     assert "runtime" not in a and b["runtime"]["exact"] is True  # where the ONNX graphs ran
