@@ -333,10 +333,12 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise ValueError(f"--runs must be at least 1, got {args.runs}")
     budget = MAX_EXTRA_MB if args.max_extra_mb is None else args.max_extra_mb
+    files = args.points or [None]  # None: the generated sweep
+    sweeps = [_load_points(argparse.Namespace(points=f, format=args.format)) for f in files]
     doc = tune(
-        args.model, _load_points(args), providers=providers, runs=args.runs,
+        args.model, sweeps, providers=providers, runs=args.runs,
         threads=args.threads, max_extra_mb=None if budget < 0 else budget,
-        memory=not args.no_memory, out=args.out, source=args.points or "generated",
+        memory=not args.no_memory, out=args.out, source=[f or "generated" for f in files],
         log=lambda line: print(line, file=sys.stderr), point_chunk=args.point_chunk,
     )  # fmt: skip
     print(json.dumps(doc, indent=2) if args.json else format_tune(doc))
@@ -646,7 +648,15 @@ def build_parser() -> argparse.ArgumentParser:
         "tune", help="measure each graph on each provider here; write the fastest placement"
     )
     p.add_argument("--model", required=True, help="model directory")
-    _add_points(p)
+    p.add_argument(
+        "--points", nargs="+", default=None, metavar="FILE",
+        help="point files, a frame each, measured together: a mix of the sweeps the model will "
+        "see (default: a generated sweep)",
+    )  # fmt: skip
+    p.add_argument(
+        "--format", default=None, choices=["nuscenes", "kitti", "npy"],
+        help="the point files' format (default: by extension: .pcd.bin, .bin, .npy)",
+    )  # fmt: skip
     p.add_argument(
         "--providers", default=None, metavar="LIST",
         help="providers to measure against cpu, comma-separated (default: every one usable "

@@ -1,18 +1,20 @@
 """A placement measured on this machine: each graph timed on each provider and precision, the
 fastest that keeps its bounds chosen, written next to the model as placement.json.
 
-    pointocc tune --model DIR --points SWEEP              # writes DIR/placement.json
+    pointocc tune --model DIR --points SWEEP [SWEEP ...]  # writes DIR/placement.json
     pointocc infer --model DIR --points SWEEP --provider tuned [--precision bf16]
 
 `PREFERRED` (`providers`) is one table measured on one machine; which provider wins a graph
 depends on the CPU, its matrix units, the provider's version and the model. `measure` runs every
-graph of one real frame (the CPU pipeline's own intermediate results) on every candidate
-placement, alternately so they see the same machine state, and records its median time and its
-largest difference from the CPU provider. It holds one session at a time, in a child process per
-graph, so tuning needs the memory of the heaviest graph on its heaviest candidate: about the
-frame's own (on `occ`, 2.76 GB to time the backbone against 2.69 GB for the frame). `choose`
-ranks, per run precision, the
-combinations of per-graph candidates by their frame time, each graph's candidate being:
+graph of one or more real frames (the CPU pipeline's own intermediate results) on every
+candidate placement, alternately so they see the same machine state, and records its median
+time over all the frames and its largest difference from the CPU provider. Several sweeps (a
+key frame and a 10-sweep cloud, a near and a far scene) tune for a mix: a graph whose cost
+grows with the points, as the projector's does, is weighed by all of them. It holds one
+session at a time, in a child process per graph, so tuning needs the memory of the heaviest
+graph on its heaviest candidate: about the frame's own (on `occ`, 2.76 GB to time the backbone
+against 2.69 GB for the frame). `choose` ranks, per run precision, the combinations of
+per-graph candidates by their frame time, each graph's candidate being:
 
 - exact where it runs fp32: max_rel against the CPU provider <= `EXACT_MAX_REL` (reduced
   precisions are judged by their labels end to end, `pointocc parity`, not per graph);
@@ -24,7 +26,7 @@ combinations of per-graph candidates by their frame time, each graph's candidate
   6e-7 between them, which moves 13 of `occ-t`'s 10.5M labels.
 
 `tune` runs the fastest combination through the whole pipeline in a child process, twice over
-the frame (a stream's steady state: the sessions hold what their first run allocated), and keeps
+the frames (a stream's steady state: the sessions hold what their first run allocated), and keeps
 it where its peak memory is at most `max_extra_mb` above the CPU provider's everywhere, else
 measures the next (with every `occ` graph on OpenVINO fp32 the frame peaks 0.46 GB above the
 CPU provider's). Memory is measured, not predicted from the graphs' own
@@ -69,7 +71,9 @@ from .session import GraphSession
 
 PLACEMENT_FILE = "placement.json"
 FORMAT = "pointocc-placement"
-FORMAT_VERSION = 2  # 2: each candidate's threads_rel, and the rule that uses it
+#: 2: each candidate's threads_rel, and the rule that uses it. ("measured_on" is a record that
+#: nothing reads back: its per-sweep lists did not change the version.)
+FORMAT_VERSION = 2
 #: A graph on another provider at fp32 must match the CPU provider's output to this, relative to
 #: its largest value: the exact bound of the parity check (`pointocc parity`), which measures
 #: the CPU provider itself within about 1e-6 of PyTorch.
@@ -178,39 +182,54 @@ def _name(p: Placement) -> str:
 
 def measure(
     model_dir: str | Path,
-    points: np.ndarray,
+    sweeps: np.ndarray | list[np.ndarray],
     placements: list[Placement],
     runs: int = 5,
     threads: int | None = None,
     log: Any = None,
     point_chunk: int | None = None,
 ) -> tuple[dict[str, dict[str, dict]], dict[str, float | None]]:
-    """({graph: {"provider:precision": {median_ms, speedup, max_rel, form}}} for one frame,
-    {"feeds" and each graph: the peak MB of the process that measured it}); `placements[0]` is
-    the reference (the CPU provider).
+    """({graph: {"provider:precision": {median_ms, speedup, max_rel, form}}} for the frames of
+    `sweeps` together, {"feeds" and each graph: the peak MB of the process that measured it});
+    `placements[0]` is the reference (the CPU provider).
 
-    One child process runs the frame through the CPU pipeline and saves each graph's calls;
-    then a child per graph times its candidates (`time_graph`, one session open at a time). So
-    no process holds more than one graph's calls and one session, and nothing one graph's
-    sessions leave allocated is carried into the next's. `log`, if
+    A child process per sweep runs its frame through the CPU pipeline and saves each graph's
+    calls; then a child per graph times its candidates on every sweep's calls (`time_graph`,
+    one session open at a time). So no process holds more than one graph's calls and one
+    session, and nothing one graph's sessions leave allocated is carried into the next's. A
+    graph that only some sweeps run (the split projector's, on the sweeps it splits) is timed
+    on theirs. `log`, if
     given, is called with a line as each graph starts; `point_chunk` is the pipeline's (None:
     split above `SPLIT_ABOVE` points)."""
     say = log or (lambda line: None)
+    sweeps = [sweeps] if isinstance(sweeps, np.ndarray) else sweeps  # one sweep, or several
     names = json.dumps([_name(p) for p in placements])
     with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
-        cloud = Path(tmp) / "points.npy"
-        np.save(cloud, points)
-        args = [str(model_dir), str(cloud), tmp, str(threads or 0), json.dumps(point_chunk)]
-        feeds = _child("_feeds_probe", args, "the frame's graph inputs")
-        peaks: dict[str, float | None] = {"feeds": feeds["peak_mb"]}
+        groups: dict[str, list[tuple[str, int]]] = {}  # {graph: [(calls file, repeat)] by sweep}
+        feeds_mb: list[float | None] = []
+        for i, points in enumerate(sweeps):
+            cloud = Path(tmp) / f"points.{i}.npy"
+            np.save(cloud, points)
+            folder = Path(tmp) / str(i)
+            folder.mkdir()
+            args = [str(model_dir), str(cloud), str(folder), str(threads or 0)]
+            feeds = _child("_feeds_probe", [*args, json.dumps(point_chunk)], "the graph inputs")
+            feeds_mb.append(feeds["peak_mb"])
+            for graph, repeat in feeds["repeat"].items():
+                groups.setdefault(graph, []).append((str(folder / f"{graph}.npz"), repeat))
+        peaks: dict[str, float | None] = {"feeds": _largest(feeds_mb)}
         doc: dict[str, dict[str, dict]] = {}
-        for graph, repeat in feeds["repeat"].items():
+        for graph, group in groups.items():
             say(f"  {graph} ...")
-            calls = str(Path(tmp) / f"{graph}.npz")
-            args = [str(model_dir), graph, calls, names, str(runs), str(threads or 0), str(repeat)]
+            args = [str(model_dir), graph, json.dumps(group), names, str(runs), str(threads or 0)]
             timed = _child("_graph_probe", args, f"the {graph} graph")
             doc[graph], peaks[graph] = timed["row"], timed["peak_mb"]
     return doc, peaks
+
+
+def _largest(values: list[float | None]) -> float | None:
+    """The largest of `values`, None where any is None (not measured)."""
+    return None if None in values else max(values)
 
 
 def time_graph(
@@ -220,11 +239,12 @@ def time_graph(
     placements: list[Placement],
     runs: int,
     threads: int | None,
-    repeat: int = 1,
+    repeat: int | list[int] = 1,
 ) -> dict[str, dict]:
     """{"provider:precision": {median_ms, speedup, max_rel, threads_rel, form}} of `graph` run
-    on `calls` (`repeat` times per frame) by each placement, `placements[0]` the reference
-    (speedup: `round_speedup` against it).
+    on `calls` by each placement, `placements[0]` the reference (speedup: `round_speedup`
+    against it). `repeat`: how many times each call stands for per frame (the point head's one
+    call for all its chunks), one count for every call or one per call.
 
     Each of the `runs` rounds opens every candidate in turn, runs the calls once to warm it
     (its arenas and pools allocated), times a second pass and closes it: the candidates
@@ -234,6 +254,9 @@ def time_graph(
     closing it, with its own at one intra-op thread (threads_rel; None where `threads` is 1)."""
     from .pipeline import ARENA
 
+    weights = [repeat] * len(calls) if isinstance(repeat, int) else list(repeat)
+    if len(weights) != len(calls):
+        raise ValueError(f"{len(weights)} repeat counts for {len(calls)} calls")
     forms = {_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
     times: dict[str, list[float]] = {_name(p): [] for p in placements}
     rel: dict[str, float] = {}
@@ -252,10 +275,12 @@ def time_graph(
             # the first round's, copied: onnxruntime's outputs can hold the session's arena
             first = [a.copy() for a in warm] if k not in rel else None
             del warm
-            t0 = time.perf_counter()
-            for f in calls:
+            total = 0.0
+            for f, weight in zip(calls, weights):
+                t0 = time.perf_counter()
                 session.run(f)
-            times[k].append((time.perf_counter() - t0) * 1e3 * repeat)
+                total += (time.perf_counter() - t0) * 1e3 * weight
+            times[k].append(total)
             del session
             if first is not None:
                 ref = first if ref is None else ref
@@ -301,7 +326,7 @@ def _load_calls(path: str | Path) -> list[dict[str, np.ndarray]]:
 
 def _feeds_probe(model_dir: str, points: str, folder: str, threads: str, point_chunk: str) -> None:
     """A child of `measure`: saves each graph's calls of the frame to FOLDER/GRAPH.npz; prints
-    {"repeat": {graph: calls per frame}, "peak_mb"}."""
+    {"repeat": {graph: how many times its calls stand for per frame}, "peak_mb"}."""
     from .pipeline import Pipeline
 
     pipeline = Pipeline.from_dir(
@@ -315,16 +340,19 @@ def _feeds_probe(model_dir: str, points: str, folder: str, threads: str, point_c
 
 
 def _graph_probe(
-    model_dir: str, graph: str, calls: str, names: str, runs: str, threads: str, repeat: str
+    model_dir: str, graph: str, group: str, names: str, runs: str, threads: str
 ) -> None:
-    """A child of `measure`: prints {"row": `time_graph`'s, "peak_mb"}."""
+    """A child of `measure`: prints {"row": `time_graph`'s on the calls of every sweep, "peak_mb"};
+    `group`: JSON [[calls file, repeat], ...], a sweep each."""
     from .model_dir import read_model_dir
 
     placements = [Placement(*k.split(":")) for k in json.loads(names)]
     model = read_model_dir(model_dir, verify=False)
-    row = time_graph(
-        model, graph, _load_calls(calls), placements, int(runs), int(threads) or None, int(repeat)
-    )
+    calls, repeat = [], []
+    for path, count in json.loads(group):
+        calls += (these := _load_calls(path))
+        repeat += [count] * len(these)
+    row = time_graph(model, graph, calls, placements, int(runs), int(threads) or None, repeat)
     print(json.dumps({"row": row, "peak_mb": _memory_mb("VmHWM")}))
 
 
@@ -344,18 +372,20 @@ def _child(probe: str, args: list[str], what: str) -> Any:
 
 def pipeline_memory_mb(
     model_dir: Path,
-    points: np.ndarray,
+    sweeps: np.ndarray | list[np.ndarray],
     spec: dict[str, str],
     threads: int | None,
     point_chunk: int | None = None,
 ) -> float | None:
-    """Peak resident memory (MB) of a fresh process that runs the frame `MEMORY_FRAMES` times
-    through the whole pipeline placed by `spec` ({graph: "provider:precision"}); None where the
-    OS does not report it (not Linux)."""
+    """Peak resident memory (MB) of a fresh process that runs the frames of `sweeps`, in turn,
+    `MEMORY_FRAMES` times over through the whole pipeline placed by `spec` ({graph:
+    "provider:precision"}); None where the OS does not report it (not Linux)."""
+    sweeps = [sweeps] if isinstance(sweeps, np.ndarray) else sweeps  # one sweep, or several
     with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
-        cloud = Path(tmp) / "points.npy"
-        np.save(cloud, points)
-        args = [str(model_dir), json.dumps(spec), str(cloud), str(threads or 0)]
+        clouds = [str(Path(tmp) / f"points.{i}.npy") for i in range(len(sweeps))]
+        for path, points in zip(clouds, sweeps):
+            np.save(path, points)
+        args = [str(model_dir), json.dumps(spec), json.dumps(clouds), str(threads or 0)]
         return _child("_pipeline_probe", [*args, json.dumps(point_chunk)], "the pipeline's memory")
 
 
@@ -372,17 +402,20 @@ def _memory_mb(field: str) -> float | None:
     return None
 
 
-def _pipeline_probe(model_dir: str, spec: str, points: str, threads: str, point_chunk: str) -> None:
-    """The child process of `pipeline_memory_mb`: prints its peak in MB."""
+def _pipeline_probe(model_dir: str, spec: str, clouds: str, threads: str, point_chunk: str) -> None:
+    """The child process of `pipeline_memory_mb` (`clouds`: JSON, the sweeps' .npy files):
+    prints its peak in MB."""
     from .pipeline import Pipeline
 
     pipeline = Pipeline.from_dir(
         model_dir, int(threads) or None, json.loads(spec), verify=False,
         point_chunk=json.loads(point_chunk),
     )  # fmt: skip
-    cloud = np.load(points)
+    sweeps = [np.load(path) for path in json.loads(clouds)]
     for _ in range(MEMORY_FRAMES):
-        _ = pipeline.occupancy(cloud) if pipeline.config.task == "occ" else pipeline.segment(cloud)
+        for cloud in sweeps:
+            run = pipeline.occupancy if pipeline.config.task == "occ" else pipeline.segment
+            run(cloud)
     print(json.dumps(_memory_mb("VmHWM")))
 
 
@@ -447,33 +480,47 @@ def settle(
 
 def tune(
     model_dir: str | Path,
-    points: np.ndarray,
+    points: np.ndarray | list[np.ndarray],
     providers: tuple[str, ...] | None = None,
     runs: int = 5,
     threads: int | None = None,
     max_extra_mb: float | None = MAX_EXTRA_MB,
     memory: bool = True,
     out: str | Path | None = None,
-    source: str = "",
+    source: str | list[str] = "",
     log: Any = None,
     point_chunk: int | None = None,
 ) -> dict:
     """Measure, choose a placement for every precision the candidates run (`settle`), and write
-    the file (default DIR/placement.json; written whole or not at all). Returns its document."""
+    the file (default DIR/placement.json; written whole or not at all). Returns its document.
+
+    `points`: one sweep or a list of them, measured together (`measure`); `source`: where each
+    came from, as the file records it (one name, or one per sweep)."""
     from .model_dir import read_model_dir
     from .pipeline import check_point_chunk, check_threads, split_chunk
-    from .preprocess import check_points
+    from .preprocess import PointsError, check_points
 
     say = log or (lambda line: None)
     model, threads = read_model_dir(model_dir), check_threads(threads)
     point_chunk = check_point_chunk(point_chunk, model)
-    points = check_points(points)  # here, not in a child process's traceback
+    sweeps = [points] if isinstance(points, np.ndarray) else list(points)
+    sources = [source] * len(sweeps) if isinstance(source, str) else list(source)
+    if not sweeps or len(sources) != len(sweeps):
+        raise ValueError(f"tune takes one or more sweeps and a source for each, got "
+                         f"{len(sweeps)} sweeps and {len(sources)} sources")  # fmt: skip
+    for i, sweep in enumerate(sweeps):  # here, not in a child process's traceback
+        try:
+            sweeps[i] = check_points(sweep)
+        except PointsError as err:
+            if len(sweeps) == 1:
+                raise
+            raise PointsError(f"sweep {i + 1} of {len(sweeps)} ({sources[i]}): {err}") from None
     path = Path(out) if out is not None else model.path / PLACEMENT_FILE
     if not path.parent.is_dir():  # before minutes of measuring, not after
         raise FileNotFoundError(f"cannot write {path}: there is no folder {path.parent}")
     placements, skipped = candidates(providers)
     say(f"timing {', '.join(map(_name, placements))} on every graph ...")
-    measured, measure_mb = measure(model.path, points, placements, runs, threads, say, point_chunk)
+    measured, measure_mb = measure(model.path, sweeps, placements, runs, threads, say, point_chunk)
     precisions = sorted({p.precision for p in placements}, key=lambda p: p != "fp32")
     peaks: dict[str, float | None] = {}  # {placement as JSON: its frame's peak}
 
@@ -481,7 +528,7 @@ def tune(
         key = json.dumps(spec, sort_keys=True)
         if memory and key not in peaks:
             say(f"the frame's memory with {spec} ...")
-            peaks[key] = pipeline_memory_mb(model.path, points, spec, threads, point_chunk)
+            peaks[key] = pipeline_memory_mb(model.path, sweeps, spec, threads, point_chunk)
         return peaks.get(key)
 
     ref_mb = frame_mb(dict.fromkeys(measured, "cpu:fp32"))
@@ -495,12 +542,13 @@ def tune(
         "format_version": FORMAT_VERSION,
         "manifest_sha256": sha256_file(model.path / MANIFEST),
         "machine": _machine(placements),
+        # a sweep each in "points", "count" and "point_chunk" (None: the projector unsplit)
         "measured_on": {
-            "points": source,
-            "count": int(len(points)),
+            "points": sources,
+            "count": [len(sweep) for sweep in sweeps],
             "runs": runs,
             "threads": threads,
-            "point_chunk": split_chunk(point_chunk, model, len(points)),
+            "point_chunk": [split_chunk(point_chunk, model, len(sweep)) for sweep in sweeps],
         },
         "bounds": {
             "exact_max_rel": EXACT_MAX_REL,
@@ -527,8 +575,10 @@ def format_tune(doc: dict) -> str:
     graphs = doc["graphs"]
     keys = list(next(iter(graphs.values())))
     w = max(10, *(len(g) + 1 for g in graphs))  # the graph column: point_features is the longest
+    counts = " + ".join(f"{n:,}" for n in doc["measured_on"]["count"])
+    frames = "a frame" if len(doc["measured_on"]["count"]) == 1 else "frames"
     lines = [
-        f"{doc['machine']['cpu']}, {doc['measured_on']['count']:,} points, median of "
+        f"{doc['machine']['cpu']}, {frames} of {counts} points, median of "
         f"{doc['measured_on']['runs']} runs (ms, speed-up over cpu, max_rel against cpu)",
         f"{'graph':<{w}}" + "".join(f"{k:>28}" for k in keys),
     ]

@@ -23,6 +23,7 @@ from pointocc_runtime.tune import (
     _load_calls,
     _save_calls,
     choose,
+    format_tune,
     load_tuned,
     round_speedup,
     settle,
@@ -193,6 +194,43 @@ def test_time_graph_alternates_its_candidates_with_one_session_open_at_a_time(
             assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k])
 
 
+def test_time_graph_weighs_each_call_by_what_it_stands_for(exported, monkeypatch):
+    """A frame's time is each call's time times how many calls it stands for (the point head's
+    one timed call for all its chunks, a call per sweep): stand-in sessions advance a stand-in
+    clock by a known time per call, so the medians are exact."""
+    import pointocc_runtime.tune as tune_module
+
+    model = read_model_dir(exported("nano-seg")[0])
+    clock = {"now": 0.0}
+    cost = {"cpu:fp32": 1.0, "openvino:fp32": 0.5}  # seconds per unit of a call's "x"
+
+    class Stand:
+        def __init__(self, path, contract, threads, placement, arena):
+            self.name = f"{placement.provider}:{placement.precision}"
+
+        def run(self, feed):
+            clock["now"] += cost[self.name] * float(feed["x"][0])
+            return [feed["x"]]
+
+    class Clock:
+        @staticmethod
+        def perf_counter():
+            return clock["now"]
+
+    monkeypatch.setattr(tune_module, "GraphSession", Stand)
+    monkeypatch.setattr(tune_module, "time", Clock)
+    placements = [Placement(*k.split(":")) for k in cost]
+    calls = [{"x": np.array([1.0])}, {"x": np.array([10.0])}]  # 1 s and 10 s on cpu
+    row = time_graph(model, "head", calls, placements, runs=2, threads=1, repeat=[3, 1])
+    assert row["cpu:fp32"]["median_ms"] == pytest.approx(13e3)  # 3 x 1 s + 1 x 10 s
+    assert row["openvino:fp32"]["median_ms"] == pytest.approx(6.5e3)
+    assert row["openvino:fp32"]["speedup"] == pytest.approx(2.0)
+    row = time_graph(model, "head", calls, placements, runs=1, threads=1, repeat=2)
+    assert row["cpu:fp32"]["median_ms"] == pytest.approx(22e3)  # every call twice
+    with pytest.raises(ValueError, match="3 repeat counts for 2 calls"):
+        time_graph(model, "head", calls, placements, runs=1, threads=1, repeat=[1, 1, 1])
+
+
 @pytest.fixture(scope="module")
 def tuned(exported, tmp_path_factory):
     """(model directory, the placement file tune wrote, its document) for nano-seg."""
@@ -252,7 +290,7 @@ def test_tune_measures_and_places_the_split_projector_where_the_frame_runs_it(ex
     out = tmp_path / "split.json"
     doc = tune(model_dir, points, runs=1, threads=1, out=out, memory=False, point_chunk=2048)
     assert set(doc["graphs"]) == {*SPLIT_GRAPHS, "backbone", "head"}
-    assert doc["measured_on"]["point_chunk"] == 2048
+    assert doc["measured_on"]["point_chunk"] == [2048]
     assert set(doc["measure_peak_mb"]) == {"feeds", *doc["graphs"]}
     for graph, measured in doc["graphs"].items():
         ref = measured["cpu:fp32"]
@@ -267,6 +305,35 @@ def test_tune_measures_and_places_the_split_projector_where_the_frame_runs_it(ex
     if set(chosen.values()) == {"cpu:fp32"}:
         whole = Pipeline.from_dir(model_dir, threads=1)
         assert np.array_equal(split.segment(points), whole.segment(points))
+
+
+def test_tune_measures_several_sweeps_together(exported, tmp_path):
+    """Every graph is timed on the calls of every sweep, the memory of a placement is that of
+    its frames run in turn, and the file records each sweep; a bad sweep is named by its place
+    and source before anything is measured."""
+    model_dir, _ = exported("nano-seg")
+    near, far = toy_sweep(5000, seed=6), toy_sweep(1500, seed=7)
+    bad = far.copy()
+    bad[3, 0] = np.inf
+    with pytest.raises(PointsError, match=r"sweep 2 of 2 \(far\): .*1 hold NaN or Inf"):
+        tune(model_dir, [near, bad], runs=1, threads=1, out=tmp_path / "x.json",
+             source=["near", "far"])  # fmt: skip
+    with pytest.raises(ValueError, match="2 sweeps and 1 sources"):
+        tune(model_dir, [near, far], runs=1, threads=1, out=tmp_path / "x.json", source=["a"])
+    assert not (tmp_path / "x.json").exists()
+
+    out = tmp_path / "both.json"
+    doc = tune(model_dir, [near, far], runs=1, threads=1, out=out, source=["near", "far"])
+    assert doc["measured_on"]["points"] == ["near", "far"]
+    assert doc["measured_on"]["count"] == [5000, 1500]
+    assert set(doc["graphs"]) == {"projector", "backbone", "head"}
+    assert set(doc["measure_peak_mb"]) == {"feeds", *doc["graphs"]}
+    assert doc["cpu_peak_mb"] > 50 and doc["frames"]["fp32"]["peak_mb"] > 50
+    chosen = doc["placements"]["fp32"]
+    pipe = Pipeline.from_dir(model_dir, threads=1, provider=str(out))
+    for graph, placement in chosen.items():
+        p = pipe.placement[graph]
+        assert f"{p.provider}:{p.precision}" == placement, graph
 
 
 def _mutated(tmp_path, doc: dict, change) -> str:
@@ -312,18 +379,21 @@ def test_a_missing_or_broken_placement_file_says_how_to_measure_one(exported, tm
 
 def test_tune_on_the_command_line(exported, tmp_path, capsys):
     model_dir, _ = exported("nano-seg")
-    sweep = tmp_path / "sweep.npy"
+    sweep, far = tmp_path / "sweep.npy", tmp_path / "far.npy"
     np.save(sweep, toy_sweep(4000, seed=4))
+    np.save(far, toy_sweep(2500, seed=5))
     out = tmp_path / "placement.json"
-    args = ["tune", "--model", str(model_dir), "--points", str(sweep), "--runs", "1",
+    args = ["tune", "--model", str(model_dir), "--points", str(sweep), str(far), "--runs", "1",
             "--threads", "1", "--no-memory", "--out", str(out)]  # fmt: skip
     assert cli([*args, "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc == json.loads(out.read_text())
     assert doc["cpu_peak_mb"] is None and doc["frames"]["fp32"]["peak_mb"] is None
     assert doc["measured_on"] == {
-        "points": str(sweep), "count": 4000, "runs": 1, "threads": 1, "point_chunk": None
+        "points": [str(sweep), str(far)], "count": [4000, 2500], "runs": 1, "threads": 1,
+        "point_chunk": [None, None],
     }  # fmt: skip
+    assert "frames of 4,000 + 2,500 points" in format_tune(doc).splitlines()[0]
     grid = tmp_path / "labels.npy"
     rc = cli(["infer", "--model", str(model_dir), "--points", str(sweep), "--out", str(grid),
               "--provider", str(out), "--json"])  # fmt: skip
@@ -337,6 +407,8 @@ def test_tune_on_the_command_line(exported, tmp_path, capsys):
     assert f"there is no folder {tmp_path / 'no'}" in capsys.readouterr().err
     assert cli([*args, "--runs", "0"]) == 2
     assert "--runs must be at least 1, got 0" in capsys.readouterr().err
+    assert cli([*args[:4], str(tmp_path / "missing.npy"), *args[5:]]) == 2
+    assert "missing.npy" in capsys.readouterr().err
 
 
 def test_the_model_card_shows_the_directory_s_placement_and_whether_it_holds_here(tuned, tmp_path):
