@@ -307,11 +307,20 @@ def test_tune_measures_and_places_the_split_projector_where_the_frame_runs_it(ex
         assert np.array_equal(split.segment(points), whole.segment(points))
 
 
-def test_tune_measures_several_sweeps_together(exported, tmp_path):
+def test_tune_measures_several_sweeps_together(exported, tmp_path, monkeypatch):
     """Every graph is timed on the calls of every sweep, the memory of a placement is that of
     its frames run in turn, and the file records each sweep; a bad sweep is named by its place
     and source before anything is measured."""
+    import pointocc_runtime.tune as tune_module
+
     model_dir, _ = exported("nano-seg")
+    children, child = [], tune_module._child
+
+    def spy(probe, args, what):  # what each child process is given
+        children.append((probe, args))
+        return child(probe, args, what)
+
+    monkeypatch.setattr(tune_module, "_child", spy)
     near, far = toy_sweep(5000, seed=6), toy_sweep(1500, seed=7)
     bad = far.copy()
     bad[3, 0] = np.inf
@@ -329,6 +338,17 @@ def test_tune_measures_several_sweeps_together(exported, tmp_path):
     assert set(doc["graphs"]) == {"projector", "backbone", "head"}
     assert set(doc["measure_peak_mb"]) == {"feeds", *doc["graphs"]}
     assert doc["cpu_peak_mb"] > 50 and doc["frames"]["fp32"]["peak_mb"] > 50
+    # a child per sweep saved its calls; each graph was timed on both sweeps' calls, the point
+    # head's one call per sweep standing for that sweep's chunks; each memory probe ran both
+    assert [p for p, _ in children].count("_feeds_probe") == 2
+    groups = {a[1]: json.loads(a[2]) for p, a in children if p == "_graph_probe"}
+    assert set(groups) == set(doc["graphs"]) and all(len(g) == 2 for g in groups.values())
+    cpu = Pipeline.from_dir(model_dir, threads=1)
+    chunks = [-(-len(cpu.prepare(s).queries) // cpu.model.query_chunk) for s in (near, far)]
+    assert [repeat for _, repeat in groups["head"]] == chunks
+    assert [repeat for _, repeat in groups["backbone"]] == [1, 1]
+    memory = [json.loads(a[2]) for p, a in children if p == "_pipeline_probe"]
+    assert memory and all(len(clouds) == 2 for clouds in memory)
     chosen = doc["placements"]["fp32"]
     pipe = Pipeline.from_dir(model_dir, threads=1, provider=str(out))
     for graph, placement in chosen.items():
