@@ -79,13 +79,19 @@ def _demo_render(args: argparse.Namespace) -> str | None:
 
 
 def _load_points(args: argparse.Namespace):
+    return _read_sweep(args.points, args.format)
+
+
+def _read_sweep(path: str | None, fmt: str | None):
+    """The points of file `path` (`fmt`: its format, None: by extension), or with no path a
+    generated sweep."""
     from pointocc_runtime.io import read_points
     from pointocc_runtime.synthetic import toy_sweep
 
-    if args.points is None:
+    if path is None:
         print("no --points given: using a generated 30,000-point sweep", file=sys.stderr)
         return toy_sweep(30_000, seed=0)
-    return read_points(args.points, args.format)
+    return read_points(path, fmt)
 
 
 def _pipeline(args: argparse.Namespace):
@@ -334,7 +340,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--runs must be at least 1, got {args.runs}")
     budget = MAX_EXTRA_MB if args.max_extra_mb is None else args.max_extra_mb
     files = args.points or [None]  # None: the generated sweep
-    sweeps = [_load_points(argparse.Namespace(points=f, format=args.format)) for f in files]
+    sweeps = [_read_sweep(f, args.format) for f in files]
     doc = tune(
         args.model, sweeps, providers=providers, runs=args.runs,
         threads=args.threads, max_extra_mb=None if budget < 0 else budget,

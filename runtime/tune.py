@@ -202,7 +202,7 @@ def measure(
     given, is called with a line as each graph starts; `point_chunk` is the pipeline's (None:
     split above `SPLIT_ABOVE` points)."""
     say = log or (lambda line: None)
-    sweeps = [sweeps] if isinstance(sweeps, np.ndarray) else sweeps  # one sweep, or several
+    sweeps = as_sweeps(sweeps)
     names = json.dumps([_name(p) for p in placements])
     with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
         groups: dict[str, list[tuple[str, int]]] = {}  # {graph: [(calls file, repeat)] by sweep}
@@ -225,6 +225,11 @@ def measure(
             timed = _child("_graph_probe", args, f"the {graph} graph")
             doc[graph], peaks[graph] = timed["row"], timed["peak_mb"]
     return doc, peaks
+
+
+def as_sweeps(points: np.ndarray | list[np.ndarray]) -> list[np.ndarray]:
+    """One sweep (an array) or several (a list of arrays), as a new list of sweeps."""
+    return [points] if isinstance(points, np.ndarray) else list(points)
 
 
 def _largest(values: list[float | None]) -> float | None:
@@ -380,7 +385,7 @@ def pipeline_memory_mb(
     """Peak resident memory (MB) of a fresh process that runs the frames of `sweeps`, in turn,
     `MEMORY_FRAMES` times over through the whole pipeline placed by `spec` ({graph:
     "provider:precision"}); None where the OS does not report it (not Linux)."""
-    sweeps = [sweeps] if isinstance(sweeps, np.ndarray) else sweeps  # one sweep, or several
+    sweeps = as_sweeps(sweeps)
     with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
         clouds = [str(Path(tmp) / f"points.{i}.npy") for i in range(len(sweeps))]
         for path, points in zip(clouds, sweeps):
@@ -412,9 +417,9 @@ def _pipeline_probe(model_dir: str, spec: str, clouds: str, threads: str, point_
         point_chunk=json.loads(point_chunk),
     )  # fmt: skip
     sweeps = [np.load(path) for path in json.loads(clouds)]
+    run = pipeline.occupancy if pipeline.config.task == "occ" else pipeline.segment
     for _ in range(MEMORY_FRAMES):
         for cloud in sweeps:
-            run = pipeline.occupancy if pipeline.config.task == "occ" else pipeline.segment
             run(cloud)
     print(json.dumps(_memory_mb("VmHWM")))
 
@@ -503,7 +508,7 @@ def tune(
     say = log or (lambda line: None)
     model, threads = read_model_dir(model_dir), check_threads(threads)
     point_chunk = check_point_chunk(point_chunk, model)
-    sweeps = [points] if isinstance(points, np.ndarray) else list(points)
+    sweeps = as_sweeps(points)
     sources = [source] * len(sweeps) if isinstance(source, str) else list(source)
     if not sweeps or len(sources) != len(sweeps):
         raise ValueError(f"tune takes one or more sweeps and a source for each, got "
