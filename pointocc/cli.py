@@ -7,6 +7,7 @@ import torch.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -27,6 +28,12 @@ def _progress(args: argparse.Namespace, label: str, total: int | None = None):
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
+    if args.bag:
+        from .recording_cmd import bag_info, format_bag_info
+
+        doc = bag_info(args.bag)
+        print(json.dumps(doc, indent=2) if args.json else format_bag_info(doc))
+        return 0
     if args.model:
         from .card import format_card, model_card
 
@@ -79,19 +86,31 @@ def _demo_render(args: argparse.Namespace) -> str | None:
 
 
 def _load_points(args: argparse.Namespace):
-    return _read_sweep(args.points, args.format)
+    from .recording_cmd import bag_points, column_map
+
+    if getattr(args, "bag", None):
+        if args.points:
+            raise ValueError("give the points with --points FILE or --bag REC, not both")
+        return bag_points(args)
+    return _read_sweep(args.points, args.format, column_map(args))
 
 
-def _read_sweep(path: str | None, fmt: str | None):
-    """The points of file `path` (`fmt`: its format, None: by extension), or with no path a
-    generated sweep."""
-    from pointocc_runtime.io import read_points
+def _read_sweep(path: str | None, fmt: str | None, columns=None):
+    """The points of file `path` (`fmt`: its format, None: by extension; `columns`: a PCD's
+    ColumnMap), or with no path a generated sweep."""
+    from pointocc_runtime.io import guess_format, read_points
+    from pointocc_runtime.recording.fields import DEFAULT_COLUMNS
     from pointocc_runtime.synthetic import toy_sweep
 
     if path is None:
         print("no --points given: using a generated 30,000-point sweep", file=sys.stderr)
         return toy_sweep(30_000, seed=0)
-    return read_points(path, fmt)
+    if columns not in (None, DEFAULT_COLUMNS) and (fmt or guess_format(path)) != "pcd":
+        raise ValueError(
+            f"--intensity-field, --intensity-scale, --fill-intensity and --ring-field choose a "
+            f"PCD's or a recording's fields; {Path(path).name} is not a .pcd"
+        )
+    return read_points(path, fmt, columns)
 
 
 def _pipeline(args: argparse.Namespace):
@@ -335,12 +354,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_tune(args: argparse.Namespace) -> int:
     from pointocc_runtime.tune import MAX_EXTRA_MB, PLACEMENT_FILE, format_tune, tune
 
+    from .recording_cmd import column_map
+
     providers = tuple(p.strip() for p in args.providers.split(",")) if args.providers else None
     if args.runs < 1:
         raise ValueError(f"--runs must be at least 1, got {args.runs}")
     budget = MAX_EXTRA_MB if args.max_extra_mb is None else args.max_extra_mb
     files = args.points or [None]  # None: the generated sweep
-    sweeps = [_read_sweep(f, args.format) for f in files]
+    sweeps = [_read_sweep(f, args.format, column_map(args)) for f in files]
     doc = tune(
         args.model, sweeps, providers=providers, runs=args.runs,
         threads=args.threads, max_extra_mb=None if budget < 0 else budget,
@@ -394,8 +415,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _stream_sweeps(args: argparse.Namespace):
-    """The sweeps of --sequence: a folder, one scene of nuscenes:DATAROOT[:VERSION], or
-    generated:N (N generated sweeps at 20 Hz, each a key frame)."""
+    """The sweeps of --bag (a recording), or of --sequence: a folder, one scene of
+    nuscenes:DATAROOT[:VERSION], or generated:N (N generated sweeps at 20 Hz, each a key
+    frame)."""
+    if args.bag:
+        from .recording_cmd import open_bag
+
+        return open_bag(args)
     spec = args.sequence
     if args.scene and not spec.startswith("nuscenes:"):
         raise ValueError(f"--scene picks a scene of a nuscenes:DATAROOT sequence, not of {spec}")
@@ -421,18 +447,28 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     from pointocc_runtime.io import save_labels
     from pointocc_runtime.stream import format_report
 
+    from .recording_cmd import McapResults, check_out_mcap
+
+    check_out_mcap(args.out_mcap, args.bag)
     out = Path(args.out) if args.out else None
     if out is not None:
         if not out.parent.is_dir():
             raise FileNotFoundError(f"cannot write into {out}: there is no folder {out.parent}")
-        out.mkdir(exist_ok=True)
     pipeline = _pipeline(args)
     seg = pipeline.config.task == "seg"
+    sweeps = _stream_sweeps(args)
+    results = McapResults(args.out_mcap, sweeps, pipeline.config, args.model) if (
+        args.out_mcap
+    ) else None  # fmt: skip
+    if out is not None:
+        out.mkdir(exist_ok=True)
 
     bar = _progress(args, "stream")
 
     def write(frame) -> None:
         bar.update(1, frame.name)
+        if results is not None:
+            results(frame)
         if out is None:
             return
         if seg:  # the key sweep's points, the lidarseg submission format
@@ -440,16 +476,27 @@ def _cmd_stream(args: argparse.Namespace) -> int:
         else:
             save_labels(out / f"{frame.name}.npy", frame.labels)
 
-    with bar:
+    with bar, results or contextlib.nullcontext():
         report = pipeline.stream(
-            _stream_sweeps(args), sweeps_per_frame=args.sweeps, max_gap_s=args.max_gap,
+            sweeps, sweeps_per_frame=args.sweeps, max_gap_s=args.max_gap,
             overlap=not args.sequential, warmup=args.warmup, on_frame=write,
         )  # fmt: skip
+    doc = {"sequence": args.sequence or args.bag, **report.as_dict()}
+    if args.bag:
+        doc["recording"] = {**sweeps.describe(), "skipped_missing_pose": sweeps.skipped}
+    if args.out_mcap:
+        doc["out_mcap"] = args.out_mcap
     if args.json:
-        doc = {"sequence": args.sequence, **report.as_dict(), "runtime": pipeline.describe()}
-        print(json.dumps(doc, indent=2))
-    else:
-        print(format_report(report))
+        print(json.dumps({**doc, "runtime": pipeline.describe()}, indent=2))
+        return 0
+    print(format_report(report))
+    if args.bag:
+        skipped = sweeps.skipped
+        print(f"{sweeps.topic} of {sweeps.path}" + (
+            f": {skipped} clouds without a pose left out" if skipped else ""
+        ))  # fmt: skip
+    if args.out_mcap:
+        print(f"wrote {args.out_mcap}")
     return 0
 
 
@@ -490,13 +537,16 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _add_points(p: argparse.ArgumentParser) -> None:
+    from .recording_cmd import add_column_options
+
     p.add_argument("--points", default=None, help="point file (default: a generated sweep)")
     p.add_argument(
         "--format",
         default=None,
-        choices=["nuscenes", "kitti", "npy"],
-        help="point file format (default: by extension: .pcd.bin, .bin, .npy)",
+        choices=["nuscenes", "kitti", "npy", "pcd"],
+        help="point file format (default: by extension: .pcd.bin, .bin, .npy, .pcd)",
     )
+    add_column_options(p)
 
 
 def _add_provider(p: argparse.ArgumentParser) -> None:
@@ -516,6 +566,8 @@ def _add_provider(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .recording_cmd import add_column_options, add_recording_options
+
     parser = argparse.ArgumentParser(
         prog="pointocc", description="PointOcc: faithful PyTorch model, ONNX export and runtime."
     )
@@ -531,6 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument(
         "--model", default=None, metavar="DIR",
         help="print this model directory's card: config, weights, precision, checks, file hashes",
+    )  # fmt: skip
+    which.add_argument(
+        "--bag", default=None, metavar="REC",
+        help="list a recording's topics, types, counts, cloud layouts and transform frames",
     )  # fmt: skip
     p.add_argument(
         "--points",
@@ -584,6 +640,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("infer", help="run a model directory on a point file (no torch)")
     p.add_argument("--model", required=True, help="model directory")
     _add_points(p)
+    add_recording_options(p, poses=False)
+    p.add_argument(
+        "--index", type=int, default=0, help="which cloud of --bag (from 0; -1: the last)"
+    )
     p.add_argument(
         "--task", default=None, choices=["seg", "occ"], help="must match the model (default: it)"
     )
@@ -660,9 +720,10 @@ def build_parser() -> argparse.ArgumentParser:
         "see (default: a generated sweep)",
     )  # fmt: skip
     p.add_argument(
-        "--format", default=None, choices=["nuscenes", "kitti", "npy"],
-        help="the point files' format (default: by extension: .pcd.bin, .bin, .npy)",
+        "--format", default=None, choices=["nuscenes", "kitti", "npy", "pcd"],
+        help="the point files' format (default: by extension: .pcd.bin, .bin, .npy, .pcd)",
     )  # fmt: skip
+    add_column_options(p)
     p.add_argument(
         "--providers", default=None, metavar="LIST",
         help="providers to measure against cpu, comma-separated (default: every one usable "
@@ -806,11 +867,14 @@ def build_parser() -> argparse.ArgumentParser:
         "stream", help="run a model directory over a sequence of sweeps: throughput, latencies"
     )
     p.add_argument("--model", required=True, help="model directory")
-    p.add_argument(
-        "--sequence", required=True, metavar="SPEC",
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument(
+        "--sequence", default=None, metavar="SPEC",
         help="a folder (poses.json + sweeps/, or frameNN_points.bin + frameNN_meta.json), "
         "nuscenes:DATAROOT[:VERSION] (one scene's LIDAR_TOP sweeps), or generated:N",
     )  # fmt: skip
+    add_recording_options(p, group=which)
+    add_column_options(p)
     p.add_argument("--scene", default=None, help="scene name of a nuscenes: sequence")
     p.add_argument(
         "--sweeps", type=int, default=None,
@@ -823,6 +887,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequential", action="store_true", help="no overlap of consecutive frames")
     p.add_argument("--warmup", type=int, default=1, help="first frames left out of the figures")
     p.add_argument("--out", default=None, help="folder for per-frame labels (NAME.bin / .npy)")
+    p.add_argument(
+        "--out-mcap", default=None, metavar="OUT.mcap",
+        help="with --bag: the labelled clouds (and occupied voxels) with the recording's /tf, "
+        "an MCAP that Foxglove and RViz 2 open",
+    )  # fmt: skip
     _add_large_sweeps(p)
     p.add_argument("--threads", type=threads_arg, default=None, help="onnxruntime intra-op threads")
     _add_provider(p)
@@ -838,6 +907,8 @@ EXTRAS = {
     "onnxscript": "export",
     "matplotlib": "plot",
     "onnxruntime_ep_openvino": "openvino",
+    "rosbags": "ros",
+    "mcap": "ros",
 }
 
 

@@ -5,6 +5,9 @@ Formats, chosen by extension or named explicitly:
     kitti     `.bin`      float32 x 4 (x, y, z, remission 0..1 or intensity 0..255); the fifth
                           channel is then 0
     npy       `.npy`      [N, 4] or [N, 5] float array
+    pcd       `.pcd`      PCL's point cloud data (ascii, binary, binary_compressed; any fields),
+                          read by field name into x, y, z, intensity[, ring] (`recording.pcd`;
+                          `columns` says which fields and which intensity scale)
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from .preprocess import PointsError
 
-FORMATS = ("nuscenes", "kitti", "npy")
+FORMATS = ("nuscenes", "kitti", "npy", "pcd")
 COLUMNS = {"nuscenes": 5, "kitti": 4}
 
 
@@ -29,9 +32,12 @@ def guess_format(path: str | Path) -> str:
         return "kitti"
     if name.endswith(".npy"):
         return "npy"
+    if name.endswith(".pcd"):
+        return "pcd"
     raise PointsError(
         f"cannot tell the point format of {Path(path).name}; expected a .pcd.bin (nuScenes, 5 "
-        "floats), .bin (KITTI, 4 floats) or .npy file, or pass --format nuscenes|kitti|npy"
+        "floats), .bin (KITTI, 4 floats), .npy or .pcd (PCL) file, or pass --format "
+        "nuscenes|kitti|npy|pcd"
     )
 
 
@@ -87,8 +93,12 @@ def _records(path: Path, cols: int) -> np.ndarray | None:
     return np.fromfile(path, dtype=np.float32).reshape(-1, cols)
 
 
-def read_points(path: str | Path, format: str | None = None) -> np.ndarray:
+def read_points(path: str | Path, format: str | None = None, columns=None) -> np.ndarray:
     """Read a point file as float32 [N, 4] or [N, 5], checked against its format.
+
+    columns: for PCD files, a `recording.fields.ColumnMap` (which field is the intensity, its
+    scale, a fill for clouds without one; default: `intensity` or `i` as it is). Rows with a
+    NaN are left out of a PCD's points.
 
     Raises:
         PointsError: unknown format; a file that is text, not a .npy, or not a whole number of
@@ -109,6 +119,11 @@ def read_points(path: str | Path, format: str | None = None) -> np.ndarray:
         raise PointsError(f"{path.name} is empty (0 bytes); expected {fmt} points")
     if fmt == "npy":
         return _read_npy(path, head)
+    if fmt == "pcd":
+        from .recording.fields import DEFAULT_COLUMNS
+        from .recording.pcd import read_pcd
+
+        return read_pcd(path, columns or DEFAULT_COLUMNS).points
     if looks_like_text(head):
         raise PointsError(
             f"{path.name} is a text file, not binary float32 {fmt} records; convert it (e.g. "

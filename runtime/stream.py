@@ -99,7 +99,7 @@ class RecordedSequence:
 
 def _stem(file: str) -> str:
     name = Path(file).name
-    for suffix in (".pcd.bin", ".bin", ".npy"):
+    for suffix in (".pcd.bin", ".bin", ".npy", ".pcd"):
         if name.endswith(suffix):
             return name[: -len(suffix)]
     return name
@@ -263,6 +263,8 @@ class FrameResult:
         labels: uint8 [num_points] (seg, classes 1..16) or [X, Y, Z] (occ, 0 = empty).
         times: ms per stage (`STAGES`, without "output").
         latency: ms from the key sweep's arrival to its labels.
+        sweep: the key sweep itself (its points, poses and, from a recording, its stamp and
+            frame), for writers that put the labels beside the points.
     """
 
     index: int
@@ -273,6 +275,7 @@ class FrameResult:
     labels: np.ndarray
     times: dict[str, float]
     latency: float
+    sweep: StampedSweep | None = None
 
 
 @dataclass
@@ -498,6 +501,13 @@ def run_stream(
     """
     if sweeps_per_frame is None:
         sweeps_per_frame = TRAINING_SWEEPS[pipeline.config.task]
+    if sweeps_per_frame and getattr(sweeps, "has_poses", True) is False:
+        raise SequenceError(
+            f"{getattr(sweeps, 'path', 'the recording')} holds no poses (no /tf, /tf_static or "
+            f"odometry), so its clouds cannot be merged: the {pipeline.config.task} model takes "
+            f"{sweeps_per_frame} earlier sweeps per frame. Name an odometry topic (--odom), or "
+            "merge none (--sweeps 0; the model then sees sparser clouds than in training)"
+        )
     buffer = SweepBuffer(sweeps_per_frame, max_gap_s=max_gap_s, on_gap=on_gap)
     stages = _Stages(pipeline, buffer)
     stats = StageStats(window)
@@ -516,6 +526,7 @@ def run_stream(
                 labels,
                 times,
                 (done - front.arrival) * 1e3,
+                front.sweep,
             )
             if on_frame is not None:
                 on_frame(frame)
