@@ -9,7 +9,7 @@ four containers (ROS 1 bag, ROS 2 sqlite3 bag, ROS 2 MCAP bag, plain MCAP file).
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -211,13 +211,16 @@ def write_recording(
     driver: str,
     *,
     storage: str = "ros2-mcap",
-    topic: str = "/lidar/points",
+    topic: str | Sequence[str] = "/lidar/points",
     cloud_frame: str = "lidar_top",
     fixed_frame: str = "world",
     base_frame: str = "base_link",
     tf: bool = True,
+    tf_child: str | None = None,
+    tf_frames: int | None = None,
     midpoints: bool = True,
     extra_topics: bool = True,
+    mutate: Callable[[dict], dict] | None = None,
     **layout,
 ) -> Path:
     """Write the frames as a recording; returns the path to open (the bag file, the ROS 2 bag
@@ -227,7 +230,12 @@ def write_recording(
     per frame at its stamp, and (midpoints) one more halfway to the next frame, interpolated
     so that every frame's own pose stays exact. extra_topics adds a std_msgs/String topic.
     `layout` goes to `cloud_bytes` (nan_rows, height, row_padding, bigendian).
+
+    For broken recordings: several topics get every cloud; tf_child names the LiDAR frame in
+    /tf_static (default cloud_frame); only the first tf_frames frames get a /tf pose; mutate
+    edits each cloud's layout dict (fields, point_step, data, ...) before it is written.
     """
+    topics = [topic] if isinstance(topic, str) else list(topic)
     path = Path(path)
     if storage == "mcap" and path.suffix != ".mcap":
         path = path.with_name(path.name + ".mcap")
@@ -237,21 +245,25 @@ def write_recording(
     with _Writer(target, storage) as w:
         types, ros1 = w.types.types, w.ros1
         if tf and frames:
-            static = [(base_frame, cloud_frame, frames[0].stamp_ns, frames[0].calib)]
+            child = tf_child or cloud_frame
+            static = [(base_frame, child, frames[0].stamp_ns, frames[0].calib)]
             w.write("/tf_static", "tf2_msgs/msg/TFMessage", frames[0].stamp_ns,
                     _tf_message(types, static, ros1))  # fmt: skip
         for i, f in enumerate(frames):
-            if tf:
+            posed = tf and (tf_frames is None or i < tf_frames)
+            if posed:
                 edge = [(fixed_frame, base_frame, f.stamp_ns, f.ego_pose)]
                 w.write("/tf", "tf2_msgs/msg/TFMessage", f.stamp_ns, _tf_message(types, edge, ros1))
+            cloud = cloud_bytes(f.points, driver, **layout)
             message = cloud_message(
-                types, cloud_bytes(f.points, driver, **layout), f.stamp_ns, cloud_frame, ros1
+                types, mutate(cloud) if mutate else cloud, f.stamp_ns, cloud_frame, ros1
             )
-            w.write(topic, "sensor_msgs/msg/PointCloud2", f.stamp_ns, message)
+            for name in topics:
+                w.write(name, "sensor_msgs/msg/PointCloud2", f.stamp_ns, message)
             if extra_topics:
                 w.write("/status", "std_msgs/msg/String", f.stamp_ns,
                         types["std_msgs/msg/String"](data=f"frame {i}"))  # fmt: skip
-            if tf and midpoints and i + 1 < len(frames):
+            if posed and midpoints and i + 1 < len(frames):
                 nxt = frames[i + 1]
                 mid = (f.stamp_ns + nxt.stamp_ns) // 2
                 u = (mid - f.stamp_ns) / (nxt.stamp_ns - f.stamp_ns)
@@ -279,3 +291,15 @@ def with_ring(points: np.ndarray, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     ring = rng.integers(0, 32, len(points)).astype(np.float32)
     return np.concatenate([points[:, :4].astype(np.float32), ring[:, None]], 1)
+
+
+def generated_frames(count: int, num_points: int = 3000, hz: float = 10.0) -> list[Frame]:
+    """count generated sweeps (x, y, z, intensity 0..255, ring) at hz, driving a circle: poses
+    from the stream's generated sequence, stamps in nanoseconds."""
+    from pointocc_runtime.stream import generated_sequence
+
+    sweeps = generated_sequence(count, num_points=num_points, hz=hz)
+    return [
+        Frame(with_ring(s.points, i), s.timestamp * 1000, s.ego_pose, s.calib)
+        for i, s in enumerate(sweeps)
+    ]

@@ -223,7 +223,7 @@ class TransformTree:
                 f"base frame {base!r} is not between {fixed!r} and {frame!r} (the chain is "
                 f"{' -> '.join(chain)})"
             )
-        split = chain.index(base) if base is not None else len(chain) - 1
+        split = chain.index(base) if base is not None else 0
         # chain[k] -> chain[k + 1] edges; a pose maps child -> parent, composed parent-first
         edges = [self.edge_at(c, stamp_ns) for c in chain[:-1]]
         calib = compose(edges[:split][::-1])
