@@ -160,7 +160,10 @@ def cloud_message(types, layout: dict, stamp_ns: int, frame: str, ros1: bool):
         header=_header(types, stamp_ns, frame, ros1),
         height=layout["height"],
         width=layout["width"],
-        fields=[field(name=n, offset=o, datatype=d, count=1) for n, o, d in layout["fields"]],
+        fields=[  # (name, offset, datatype[, count])
+            field(name=f[0], offset=f[1], datatype=f[2], count=f[3] if len(f) > 3 else 1)
+            for f in layout["fields"]
+        ],
         is_bigendian=layout["is_bigendian"],
         point_step=layout["point_step"],
         row_step=layout["row_step"],

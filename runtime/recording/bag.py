@@ -212,11 +212,18 @@ class Recording:
 
     def _open(self):
         AnyReader, AnyReaderError = _rosbags()
+        _check_container(self.path)
         try:
             reader = AnyReader([self.path])
             reader.open()
         except (AnyReaderError, OSError, KeyError, ValueError) as err:
-            raise RecordingError(f"cannot read the recording {self.path}: {err}") from None
+            hint = ""
+            if "end magic" in str(err):
+                hint = (
+                    " (an MCAP cut short, e.g. by a recorder that crashed, can be mended with "
+                    "the mcap command line: mcap recover IN -o OUT)"
+                )
+            raise RecordingError(f"cannot read the recording {self.path}: {err}{hint}") from None
         return reader, AnyReaderError
 
     def _messages(self) -> Iterator[tuple[int, int, Any]]:
@@ -286,9 +293,26 @@ class Recording:
         raise RecordingError(f"{self.path}: the recording ended before cloud {index}")
 
 
+def _check_container(path: Path) -> None:
+    """A .bag file, a .mcap file or a ROS 2 bag folder, else RecordingError saying which."""
+    if path.is_dir():
+        if not (path / "metadata.yaml").is_file():
+            raise RecordingError(
+                f"{path} is a folder without metadata.yaml, so not a ROS 2 bag; a recording is "
+                "a ROS 1 .bag file, a ROS 2 bag folder or a .mcap file"
+            )
+    elif path.suffix.lower() not in (".bag", ".mcap"):
+        raise RecordingError(
+            f"cannot tell what recording {path.name} is: expected a ROS 1 .bag file, a ROS 2 bag "
+            "folder (metadata.yaml + .db3 or .mcap files) or a .mcap file"
+        )
+
+
 def recording_topics(path: str | Path) -> tuple[list[TopicInfo], dict[str, Any]]:
     """The topics of a recording and a summary (start, end, duration, message count)."""
     path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no recording at {path}")
     recording = Recording(path, "", [], TransformTree(), [])
     reader, _ = recording._open()
     try:
