@@ -297,12 +297,14 @@ def with_ring(points: np.ndarray, seed: int = 0) -> np.ndarray:
 
 
 def generated_frames(count: int, num_points: int = 3000, hz: float = 10.0) -> list[Frame]:
-    """count generated sweeps (x, y, z, intensity 0..255, ring) at hz, driving a circle: poses
-    from the stream's generated sequence, stamps in nanoseconds."""
+    """count generated sweeps (x, y, z, intensity 0..255 whole numbers so that a uint8 field
+    holds them exactly, ring) at hz, driving a circle: poses from the stream's generated
+    sequence, stamps in nanoseconds."""
     from pointocc_runtime.stream import generated_sequence
 
-    sweeps = generated_sequence(count, num_points=num_points, hz=hz)
-    return [
-        Frame(with_ring(s.points, i), s.timestamp * 1000, s.ego_pose, s.calib)
-        for i, s in enumerate(sweeps)
-    ]
+    frames = []
+    for i, s in enumerate(generated_sequence(count, num_points=num_points, hz=hz)):
+        points = with_ring(s.points, i)
+        points[:, 3] = np.round(points[:, 3])
+        frames.append(Frame(points, s.timestamp * 1000, s.ego_pose, s.calib))
+    return frames

@@ -42,9 +42,45 @@ def main(model_dir: str) -> int:
         assert np.array_equal(np.fromfile(out, np.uint8), labels)
         rc = cli(["bench", "--model", model_dir, "--points", str(sweep), "--runs", "2"])
         assert rc == 0, rc
+        recordings(model_dir, pipeline, Path(tmp))
     assert "torch" not in sys.modules
-    print("runtime without torch: segment, infer and bench work on", model_dir)
+    print("runtime without torch: segment, infer, bench, PCD and recordings work on", model_dir)
     return 0
+
+
+def recordings(model_dir: str, pipeline, tmp: Path) -> None:
+    """A PCD file, a ROS 1 bag and an MCAP in; the results MCAP out and read back (the `ros`
+    extra is installed beside the base runtime here; pypcd4 and torch are not)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from recordings import generated_frames, write_recording
+
+    from pointocc.cli import main as cli
+    from pointocc_runtime.io import read_points
+    from pointocc_runtime.recording.bag import open_recording
+
+    frames = generated_frames(2, num_points=3000)
+    points = frames[0].points
+    pcd = tmp / "cloud.pcd"
+    header = (
+        "VERSION 0.7\nFIELDS x y z intensity ring\nSIZE 4 4 4 4 4\nTYPE F F F F F\n"
+        f"COUNT 1 1 1 1 1\nWIDTH {len(points)}\nHEIGHT 1\nPOINTS {len(points)}\nDATA binary\n"
+    )
+    pcd.write_bytes(header.encode() + points.tobytes())
+    assert np.array_equal(read_points(pcd), points)
+
+    for storage in ("ros1", "mcap"):
+        bag = write_recording(tmp / f"rec-{storage}", frames, "hesai", storage=storage, height=2)
+        sweeps = list(open_recording(bag))
+        assert len(sweeps) == 2 and all(
+            np.array_equal(s.points, f.points) for s, f in zip(sweeps, frames)
+        )
+        out = tmp / f"results-{storage}.mcap"
+        rc = cli(["stream", "--model", model_dir, "--bag", str(bag), "--out-mcap", str(out)])
+        assert rc == 0, rc
+        again = []
+        pipeline.stream(open_recording(out, "/pointocc/points"), on_frame=again.append)
+        for frame, f in zip(again, frames):
+            assert np.array_equal(frame.labels, pipeline.segment(f.points))
 
 
 if __name__ == "__main__":
