@@ -3,7 +3,7 @@
     python benchmarks/recording.py decode --model m/nano-occ [--model m/occ] [--runs 20]
     python benchmarks/recording.py memory --model m/nano-seg [--clouds 1000] [--points 20000]
 
-decode: the shared 271,934-point 10-sweep cloud (`../shared/data/nuscenes_10sweeps`) as one
+decode: the shared 271,156-point 10-sweep cloud (`../shared/data/nuscenes_10sweeps`) as one
 PointCloud2 message in each driver's layout (tests/recordings.py), serialised as rosbag2 stores
 it. Per layout, the median over --runs of deserialising the message (rosbags) and decoding it
 into the model's columns (`decode_cloud`), beside `np.fromfile` of the same points as a .pcd.bin

@@ -447,7 +447,7 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     from pointocc_runtime.io import save_labels
     from pointocc_runtime.stream import format_report
 
-    from .recording_cmd import McapResults, check_out_mcap
+    from .recording_cmd import check_out_mcap, mcap_results
 
     check_out_mcap(args.out_mcap, args.bag)
     out = Path(args.out) if args.out else None
@@ -457,7 +457,7 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     pipeline = _pipeline(args)
     seg = pipeline.config.task == "seg"
     sweeps = _stream_sweeps(args)
-    results = McapResults(args.out_mcap, sweeps, pipeline.config, args.model) if (
+    results = mcap_results(args.out_mcap, sweeps, pipeline.config, args.model) if (
         args.out_mcap
     ) else None  # fmt: skip
     if out is not None:

@@ -8,7 +8,6 @@ into their arguments and frames into results records.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -154,78 +153,10 @@ def format_bag_info(doc: dict[str, Any]) -> str:
 # pointocc stream --out-mcap
 
 
-def labels_at_points(points: np.ndarray, grid: np.ndarray, occ_range) -> np.ndarray:
-    """The grid's label at each point (0 outside the grid): uint8 [N] of points [N, >= 3]."""
-    lo = np.asarray(occ_range[:3], np.float64)
-    step = (np.asarray(occ_range[3:], np.float64) - lo) / np.asarray(grid.shape)
-    index = np.floor((points[:, :3].astype(np.float64) - lo) / step).astype(np.int64)
-    inside = ((index >= 0) & (index < np.asarray(grid.shape))).all(axis=1)
-    out = np.zeros(len(points), np.uint8)
-    out[inside] = grid[tuple(index[inside].T)]
-    return out
+def mcap_results(path: str, recording, config, model: str):
+    from pointocc_runtime.recording.results import RecordingResults
 
-
-class McapResults:
-    """on_frame for `stream --bag --out-mcap`: per key frame the labelled cloud and (occupancy)
-    the occupied voxels at the cloud's stamp and frame, with the recording's transforms copied
-    in time order. Use as a context manager: the file appears only when the stream completes."""
-
-    def __init__(self, path: str, recording, config, model: str):
-        from pointocc_runtime.recording.mcap_out import ResultsWriter
-
-        self.config, self.recording = config, recording
-        self.tf = list(recording.tf_messages)
-        self.next_tf = 0
-        metadata = {
-            "pointocc": __version__, "model": str(model), "config": config.name,
-            "task": config.task, "recording": str(recording.path), "topic": recording.topic,
-            "reading": json.dumps(recording.describe()),
-        }  # fmt: skip
-        self.writer = ResultsWriter(
-            path, class_names=config.class_names, class_colours=config.class_colours,
-            metadata=metadata,
-        )  # fmt: skip
-        size = (np.asarray(config.occ_range[3:]) - np.asarray(config.occ_range[:3])) / np.asarray(
-            config.occ_size
-        )
-        self.voxel_size = tuple(float(v) for v in size)
-        self.frames = 0
-
-    def __enter__(self) -> McapResults:
-        for log_time, edges, static in self.tf:  # latched: first in the file
-            if static:
-                self.writer.transforms(log_time, edges, static=True)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if exc[0] is None:
-            self._transforms_until(None)
-        self.writer.__exit__(*exc)
-
-    def _transforms_until(self, stamp_ns: int | None) -> None:
-        while self.next_tf < len(self.tf):
-            log_time, edges, static = self.tf[self.next_tf]
-            if stamp_ns is not None and log_time > stamp_ns:
-                return
-            if not static:
-                self.writer.transforms(log_time, edges, static=False)
-            self.next_tf += 1
-
-    def __call__(self, frame) -> None:
-        sweep = frame.sweep
-        self._transforms_until(sweep.stamp_ns)
-        points = sweep.points
-        if self.config.task == "seg":
-            labels = frame.labels[: frame.num_key_points]
-        else:
-            labels = labels_at_points(points, frame.labels, self.config.occ_range)
-        self.writer.cloud(sweep.stamp_ns, sweep.frame_id, points, labels)
-        if self.config.task == "occ":
-            from pointocc_runtime.formats import occupied_voxels
-
-            centres, ids = occupied_voxels(frame.labels, self.config.occ_range)
-            self.writer.voxels(sweep.stamp_ns, sweep.frame_id, centres, ids, self.voxel_size)
-        self.frames += 1
+    return RecordingResults(path, recording, config, model=model, version=__version__)
 
 
 def check_out_mcap(path: str | None, bag: str | None) -> None:
@@ -242,7 +173,7 @@ def check_out_mcap(path: str | None, bag: str | None) -> None:
 
 __all__ = [
     "DEFAULT_COLUMNS",
-    "McapResults",
+    "mcap_results",
     "add_column_options",
     "add_recording_options",
     "bag_info",
@@ -250,6 +181,5 @@ __all__ = [
     "check_out_mcap",
     "column_map",
     "format_bag_info",
-    "labels_at_points",
     "open_bag",
 ]

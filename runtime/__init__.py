@@ -27,6 +27,8 @@ from .preprocess import (
     occupancy_queries,
     prepare_points,
 )
+from .recording.bag import open_recording
+from .recording.fields import ColumnMap
 from .stream import StreamReport, generated_sequence, open_sequence
 from .sweeps import StampedSweep, SweepBuffer, SweepError, merge_sweeps
 from .synthetic import toy_sweep
@@ -38,6 +40,7 @@ __all__ = [
     "NUSCENES16_CLASSES",
     "PLANES",
     "PRESETS",
+    "ColumnMap",
     "ConfigError",
     "ModelDirError",
     "Pipeline",
@@ -55,6 +58,7 @@ __all__ = [
     "get_config",
     "merge_sweeps",
     "occupancy_queries",
+    "open_recording",
     "open_sequence",
     "prepare_points",
     "read_model_dir",

@@ -32,11 +32,11 @@ from recordings import (  # noqa: E402
 )
 
 from pointocc.cli import main  # noqa: E402
-from pointocc.recording_cmd import labels_at_points  # noqa: E402
 from pointocc_runtime import Pipeline  # noqa: E402
 from pointocc_runtime.formats import occupied_voxels  # noqa: E402
 from pointocc_runtime.recording.bag import RecordingError, open_recording  # noqa: E402
 from pointocc_runtime.recording.fields import ColumnMap  # noqa: E402
+from pointocc_runtime.recording.results import labels_at_points  # noqa: E402
 from pointocc_runtime.recording.tf import PoseError, Transform, TransformTree, slerp  # noqa: E402
 from pointocc_runtime.stream import SequenceError, open_sequence, write_sequence  # noqa: E402
 
