@@ -2,6 +2,7 @@
 
     python benchmarks/recording.py decode --model m/nano-occ [--model m/occ] [--runs 20]
     python benchmarks/recording.py memory --model m/nano-seg [--clouds 1000] [--points 20000]
+    python benchmarks/recording.py pcd [--runs 20]
 
 decode: the shared 271,156-point 10-sweep cloud (`../shared/data/nuscenes_10sweeps`) as one
 PointCloud2 message in each driver's layout (tests/recordings.py), serialised as rosbag2 stores
@@ -10,8 +11,11 @@ into the model's columns (`decode_cloud`), beside `np.fromfile` of the same poin
 and the median frame (`Pipeline.occupancy` or `segment`) of each --model on those points, run in
 the same process, alternately; the figure that matters is decode / frame.
 
+pcd: the same cloud as binary and binary_compressed PCD files read by `read_pcd`, beside
+`np.fromfile` of the floats.
+
 memory: a generated recording of --clouds clouds (ROS 2 MCAP, Velodyne layout, /tf poses),
-read three ways, each in a fresh process reporting its peak RSS (getrusage) and the RSS after
+read three ways, each in a fresh process reporting its peak RSS (VmHWM) and the RSS after
 each tenth of the recording: iterating `open_recording` (clouds decoded with poses); `stream
 --bag` of --model over it (no output); and, as the baseline, the interpreter with the same
 imports done. Flat memory: the RSS after the last tenth equals that after the first within the
@@ -23,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
@@ -38,16 +41,22 @@ sys.path.insert(0, str(HERE.parent / "tests"))
 SHARED = HERE.parents[1] / "shared" / "data"
 
 
-def rss_mb() -> float:
+def _status(key: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(key):
                 return int(line.split()[1]) / 1024
     return float("nan")
 
 
+def rss_mb() -> float:
+    return _status("VmRSS:")
+
+
 def peak_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """This process's peak RSS (VmHWM, reset by exec; getrusage's ru_maxrss is not: a child
+    would report its parent's peak)."""
+    return _status("VmHWM:")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -113,6 +122,58 @@ def decode(models: list[str], runs: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
+# pcd
+
+
+def pcd(runs: int) -> dict:
+    """The 10-sweep cloud as PCD files (x y z intensity float32, ring uint16): `read_pcd` of the
+    binary and (with the `lzf` module to compress) binary_compressed files, against
+    `np.fromfile` of the same floats; medians of `runs`."""
+    from pointocc_runtime.recording import pcd as reader
+
+    (path,) = sorted((SHARED / "nuscenes_10sweeps").glob("*.pcd.bin"))
+    points = np.fromfile(path, np.float32).reshape(-1, 5)
+    n = len(points)
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
+                      ("ring", "<u2")])  # fmt: skip
+    rows = np.zeros(n, dtype)
+    for i, name in enumerate(dtype.names):
+        rows[name] = points[:, i] if name != "ring" else np.round(points[:, 4] * 10)
+    head = (f"VERSION 0.7\nFIELDS x y z intensity ring\nSIZE 4 4 4 4 2\nTYPE F F F F U\n"
+            f"COUNT 1 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA ")  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        files = {"binary": Path(tmp) / "b.pcd", "binary_compressed": Path(tmp) / "c.pcd"}
+        files["binary"].write_bytes((head + "binary\n").encode() + rows.tobytes())
+        try:
+            import lzf
+
+            columns = b"".join(rows[name].tobytes() for name in dtype.names)
+            packed = lzf.compress(columns)
+            files["binary_compressed"].write_bytes(
+                (head + "binary_compressed\n").encode()
+                + np.array([len(packed), len(columns)], "<u4").tobytes()
+                + packed
+            )
+        except ImportError:
+            del files["binary_compressed"]
+        bin_file = Path(tmp) / "p.bin"
+        points.tofile(bin_file)
+        times: dict[str, list[float]] = {f"read_pcd {k}": [] for k in files}
+        times["np.fromfile"] = []
+        for _ in range(runs):
+            for kind, file in files.items():
+                t0 = time.perf_counter()
+                cloud = reader.read_pcd(file)
+                times[f"read_pcd {kind}"].append((time.perf_counter() - t0) * 1e3)
+                assert np.array_equal(cloud.points[:, :4], points[:, :4]), kind
+            t0 = time.perf_counter()
+            np.fromfile(bin_file, np.float32).reshape(-1, 5)
+            times["np.fromfile"].append((time.perf_counter() - t0) * 1e3)
+    ms = {name: round(statistics.median(v), 2) for name, v in times.items()}
+    return {"points": n, "runs": runs, "median_ms": ms}
+
+
+# ------------------------------------------------------------------------------------------------
 # memory
 
 
@@ -132,7 +193,7 @@ def child(kind: str, bag: str, model: str | None, clouds: int) -> dict:
     t0 = time.perf_counter()
     count = 0
     if kind == "baseline":
-        pass
+        rss[0] = round(rss_mb(), 1)
     elif kind == "read":
         for _ in open_recording(bag):
             count += 1
@@ -185,6 +246,8 @@ def main() -> int:
     p = sub.add_parser("decode")
     p.add_argument("--model", action="append", required=True, help="model directories")
     p.add_argument("--runs", type=int, default=20)
+    p = sub.add_parser("pcd")
+    p.add_argument("--runs", type=int, default=20)
     p = sub.add_parser("memory")
     p.add_argument("--model", required=True)
     p.add_argument("--clouds", type=int, default=1000)
@@ -197,6 +260,8 @@ def main() -> int:
     args = parser.parse_args()
     if args.what == "decode":
         doc = decode(args.model, args.runs)
+    elif args.what == "pcd":
+        doc = pcd(args.runs)
     elif args.what == "memory":
         doc = memory(args.model, args.clouds, args.points)
     else:
