@@ -99,7 +99,10 @@ def run_render(args: argparse.Namespace, log=print) -> dict[str, Any]:
         if gt is None:
             gt = frame.occupancy if config.task == "occ" else frame.point_labels
     if args.points:
-        points, name = read_points(args.points, args.format), Path(args.points).name
+        from .recording_cmd import column_map
+
+        points = read_points(args.points, args.format, column_map(args))
+        name = Path(args.points).name
     if args.model:
         from pointocc_runtime.pipeline import Pipeline
 

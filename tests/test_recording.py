@@ -376,3 +376,21 @@ def test_a_gap_in_the_poses_is_refused():
     tree.add(_edge("world", "base_link", 3_000_000_000, t=(30, 0, 0)))
     with pytest.raises(PoseError, match=r"a gap of 3.000 s .* more than the 1.000 s allowed"):
         tree.edge_at("base_link", 1_000_000_000)
+
+
+def test_infer_reads_a_drivers_pcd_with_a_filled_intensity(exported, tmp_path, capsys):
+    """The real VLP-32 sweep as its driver wrote it (x y z only): refused without a fill, and
+    with --fill-intensity 0 labelled as the same points given as an array."""
+    pcd = shared_file("lidar_pcd", "velodyne_vlp32.pcd")
+    model = exported("nano-seg")[0]
+    out = tmp_path / "vlp.npy"
+    argv = ["infer", "--model", str(model), "--points", str(pcd), "--out", str(out)]
+    assert main(argv) == 2 and not out.exists()
+    assert "its fields are x, y, z" in capsys.readouterr().err
+    assert main([*argv, "--fill-intensity", "0"]) == 0
+    points = np.fromfile(pcd, np.uint8)  # the header ends at "DATA binary\n"
+    body = points[bytes(points).index(b"DATA binary\n") + len(b"DATA binary\n") :]
+    xyz = body.view(np.float32).reshape(-1, 3)
+    expected = Pipeline.from_dir(model).segment(np.concatenate([xyz, np.zeros((len(xyz), 1),
+                                                                np.float32)], 1))  # fmt: skip
+    np.testing.assert_array_equal(np.load(out), expected)
