@@ -106,28 +106,27 @@ def _stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def _transform(stamped: Any) -> Transform:
-    """A geometry_msgs/TransformStamped as a Transform (rotation reordered to w, x, y, z)."""
-    t, q = stamped.transform.translation, stamped.transform.rotation
+def _edge(header: Any, child: str, t: Any, q: Any) -> Transform:
+    """header.frame_id <- child at header.stamp; ROS quaternions (x, y, z, w) to w, x, y, z."""
     return Transform(
-        _frame(stamped.header.frame_id),
-        _frame(stamped.child_frame_id),
-        _stamp_ns(stamped.header.stamp),
+        _frame(header.frame_id),
+        _frame(child),
+        _stamp_ns(header.stamp),
         (float(t.x), float(t.y), float(t.z)),
         (float(q.w), float(q.x), float(q.y), float(q.z)),
     )
 
 
+def _transform(stamped: Any) -> Transform:
+    """A geometry_msgs/TransformStamped as a Transform."""
+    transform = stamped.transform
+    return _edge(stamped.header, stamped.child_frame_id, transform.translation, transform.rotation)
+
+
 def _odometry(message: Any) -> Transform:
     """A nav_msgs/Odometry's pose as the edge child_frame_id -> header.frame_id."""
-    p, q = message.pose.pose.position, message.pose.pose.orientation
-    return Transform(
-        _frame(message.header.frame_id),
-        _frame(message.child_frame_id),
-        _stamp_ns(message.header.stamp),
-        (float(p.x), float(p.y), float(p.z)),
-        (float(q.w), float(q.x), float(q.y), float(q.z)),
-    )
+    pose = message.pose.pose
+    return _edge(message.header, message.child_frame_id, pose.position, pose.orientation)
 
 
 def cloud_fields(message: Any, what: str) -> list[Field]:
