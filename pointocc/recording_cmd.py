@@ -8,6 +8,7 @@ into their arguments and frames into results records.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -101,7 +102,7 @@ def bag_points(args: argparse.Namespace) -> np.ndarray:
     sweep = recording.cloud(args.index)
     if sweep.dropped:
         print(f"cloud {sweep.index} of {recording.topic}: {sweep.dropped:,} points with a NaN "
-              "left out", flush=True)  # fmt: skip
+              "left out", file=sys.stderr)  # fmt: skip
     return sweep.points
 
 
