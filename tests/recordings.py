@@ -175,18 +175,23 @@ def cloud_message(types, layout: dict, stamp_ns: int, frame: str, ros1: bool):
 class _Writer:
     """rosbags' ROS 1 or ROS 2 writer behind one add/write interface."""
 
-    def __init__(self, path: Path, storage: str):
+    def __init__(self, path: Path, storage: str, compression: str | None = None):
         from rosbags.rosbag1 import Writer as Writer1
-        from rosbags.rosbag2 import StoragePlugin
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
         from rosbags.rosbag2 import Writer as Writer2
 
         self.ros1 = storage == "ros1"
         self.types = _typestore(self.ros1)
         if self.ros1:
             self.writer = Writer1(path)
+            if compression:  # "bz2" or "lz4" chunks
+                self.writer.set_compression(Writer1.CompressionFormat[compression.upper()])
         else:
             plugin = StoragePlugin.SQLITE3 if storage == "ros2-sqlite3" else StoragePlugin.MCAP
             self.writer = Writer2(path, version=9, storage_plugin=plugin)
+            if compression:  # zstd per "file", per "message", or MCAP's chunks ("storage")
+                mode = CompressionMode[compression.upper()]
+                self.writer.set_compression(mode, CompressionFormat.ZSTD)
         self.connections: dict[str, object] = {}
 
     def __enter__(self):
@@ -224,6 +229,7 @@ def write_recording(
     midpoints: bool = True,
     extra_topics: bool = True,
     mutate: Callable[[dict], dict] | None = None,
+    compression: str | None = None,
     **layout,
 ) -> Path:
     """Write the frames as a recording; returns the path to open (the bag file, the ROS 2 bag
@@ -237,6 +243,8 @@ def write_recording(
     For broken recordings: several topics get every cloud; tf_child names the LiDAR frame in
     /tf_static (default cloud_frame); only the first tf_frames frames get a /tf pose; mutate
     edits each cloud's layout dict (fields, point_step, data, ...) before it is written.
+    compression: ROS 1 "bz2" or "lz4" chunks; ROS 2 zstd per "file", "message" or (MCAP)
+    "storage" chunks.
     """
     topics = [topic] if isinstance(topic, str) else list(topic)
     path = Path(path)
@@ -245,7 +253,7 @@ def write_recording(
     bag = path.with_name(path.name + ".bag") if storage == "ros1" else path
     target = path.with_name(path.name + "-bag") if storage == "mcap" else bag
     frames = list(frames)
-    with _Writer(target, storage) as w:
+    with _Writer(target, storage, compression) as w:
         types, ros1 = w.types.types, w.ros1
         if tf and frames:
             child = tf_child or cloud_frame

@@ -106,6 +106,21 @@ def test_a_recording_gives_exactly_the_points_stamps_and_poses(storage, driver, 
 
 
 @pytest.mark.parametrize(
+    "storage, compression",
+    [("ros1", "bz2"), ("ros1", "lz4"), ("ros2-sqlite3", "message"), ("ros2-sqlite3", "file"),
+     ("ros2-mcap", "storage"), ("mcap", "storage")],
+)  # fmt: skip
+def test_compressed_recordings_give_the_same_points(storage, compression, source, tmp_path):
+    frames, _ = source
+    bag = write_recording(tmp_path / "c", frames[:2], "ouster", storage=storage,
+                          compression=compression)  # fmt: skip
+    sweeps = list(open_recording(bag))
+    assert len(sweeps) == 2
+    for sweep, frame in zip(sweeps, frames):
+        np.testing.assert_array_equal(sweep.points, frame.points)
+
+
+@pytest.mark.parametrize(
     "storage, driver", [("ros1", "velodyne"), ("ros2-sqlite3", "ouster"),
                         ("ros2-mcap", "hesai"), ("mcap", "livox")],
 )  # fmt: skip
