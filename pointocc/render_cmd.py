@@ -99,7 +99,7 @@ def run_render(args: argparse.Namespace, log=print) -> dict[str, Any]:
         if gt is None:
             gt = frame.occupancy if config.task == "occ" else frame.point_labels
     if args.points:
-        from .recording_cmd import column_map
+        from .cli.recording import column_map
 
         points = read_points(args.points, args.format, column_map(args))
         name = Path(args.points).name

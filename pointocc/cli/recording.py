@@ -16,7 +16,7 @@ import numpy as np
 
 from pointocc_runtime.recording.fields import DEFAULT_COLUMNS, ColumnMap
 
-from . import __version__
+from .. import __version__
 
 
 def add_column_options(p: argparse.ArgumentParser) -> None:
