@@ -230,6 +230,8 @@ class Recording:
         reader, AnyReaderError = self._open()
         try:
             connections = [c for c in reader.connections if c.topic == self.topic]
+            if not connections:  # (an empty filter would read every topic)
+                return
             messages = reader.messages(connections=connections)
             index = 0
             while True:
