@@ -32,7 +32,8 @@ from pointocc_runtime.contract import (
     contracts,
     form_key,
 )
-from pointocc_runtime.pipeline import Pipeline, labels_from_logits, projector_feed
+from pointocc_runtime.labels import labels_from_logits
+from pointocc_runtime.pipeline import Pipeline, projector_feed
 from pointocc_runtime.preprocess import prepare_points
 from pointocc_runtime.sampling import grid_chunks, grid_tables, point_tables
 from pointocc_runtime.split import chunk_bounds, pooled_slots, split_planes, sweep_statistics

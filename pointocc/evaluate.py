@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from pointocc_runtime.config import NUSCENES16_CLASSES
-from pointocc_runtime.pipeline import Pipeline, check_finite, labels_from_logits
+from pointocc_runtime.labels import check_finite, labels_from_logits
+from pointocc_runtime.pipeline import Pipeline
 from pointocc_runtime.preprocess import prepare_points
 
 from .data.augment import (

@@ -16,7 +16,9 @@ import numpy as np
 
 from .config import PLANES, PointOccConfig
 from .contract import SPLIT_GRAPHS, GraphContract
+from .labels import check_finite, expand, labels_from_logits
 from .model_dir import ModelDir, ModelDirError, read_model_dir
+from .placement import is_tuned, load_tuned
 from .pooling import FIXED_TREE_POINTS
 from .preprocess import (
     DEFAULT_BOUNDS,
@@ -30,7 +32,6 @@ from .providers import graph_forms, resolve_placement, versions
 from .sampling import GridChunk, GridTables, grid_chunks, grid_tables, point_tables
 from .session import GraphSession
 from .split import POINT_CHUNK, SPLIT_ABOVE, split_planes
-from .tune import is_tuned, load_tuned
 from .upsample import grid_labels
 
 #: onnxruntime memory arena per graph (see `GraphSession`).
@@ -79,44 +80,6 @@ def check_threads(threads) -> int | None:
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be a positive int or None, got {threads!r}")
     return threads
-
-
-class NonFiniteLogitsError(RuntimeError):
-    """The graphs produced NaN or Inf logits: no label is derived from them."""
-
-
-def check_finite(logits: np.ndarray, what: str, axis: int = -1) -> None:
-    """Raise NonFiniteLogitsError if any logit is NaN or Inf (an argmax would silently turn
-    them into class labels); `axis` is the class axis."""
-    finite = np.isfinite(logits)
-    if not finite.all():
-        bad = int((~finite).any(axis=axis).sum())
-        raise NonFiniteLogitsError(
-            f"{bad:,} {what} got NaN or Inf logits, so no labels were written; the input is "
-            "outside what the model can represent (check the points' bounds) or the model "
-            "directory is damaged (re-export it)"
-        )
-
-
-def labels_from_logits(logits: np.ndarray, task: str) -> np.ndarray:
-    """(Q, classes) logits -> uint8 labels. Segmentation never predicts class 0 (noise), as the
-    nuScenes-lidarseg benchmark requires labels 1..16; occupancy keeps 0 = empty.
-
-    Raises:
-        NonFiniteLogitsError: a logit is NaN or Inf.
-    """
-    check_finite(logits, "points" if task == "seg" else "voxels")
-    if task == "seg":
-        return (logits[:, 1:].argmax(axis=1) + 1).astype(np.uint8)
-    return logits.argmax(axis=1).astype(np.uint8)
-
-
-def expand(values: np.ndarray, keep: np.ndarray, fill) -> np.ndarray:
-    """Rows of the kept points (K, ...) back at their places among all N (`keep` bool [N]),
-    `fill` in the rows of the dropped ones -> (N, ...)."""
-    out = np.full((len(keep), *values.shape[1:]), fill, values.dtype)
-    out[keep] = values
-    return out
 
 
 def projector_feed(

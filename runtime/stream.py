@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from .io import read_points, write_atomic
-from .pipeline import check_finite, expand, labels_from_logits
+from .labels import check_finite, expand, labels_from_logits
 from .preprocess import PreparedPoints
 from .sweeps import DEFAULT_MAX_GAP_S, StampedSweep, SweepBuffer
 from .synthetic import toy_sweep

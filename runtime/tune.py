@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -56,6 +55,17 @@ import numpy as np
 from .config import PLANES
 from .io import write_atomic
 from .model_dir import MANIFEST, ModelDir, sha256_file
+from .placement import (  # noqa: F401  (the file's names, importable from the tuner too)
+    FORMAT,
+    FORMAT_VERSION,
+    PLACEMENT_FILE,
+    PRECISIONS_OF,
+    TUNED,
+    is_tuned,
+    load_tuned,
+    machine_record,
+    placement_name,
+)
 from .providers import (
     PRECISIONS,
     PROVIDERS,
@@ -63,17 +73,10 @@ from .providers import (
     ProviderError,
     check_available,
     check_precision,
-    cpu_name,
     graph_forms,
-    versions,
 )
 from .session import GraphSession
 
-PLACEMENT_FILE = "placement.json"
-FORMAT = "pointocc-placement"
-#: 2: each candidate's threads_rel, and the rule that uses it. ("measured_on" is a record that
-#: nothing reads back: its per-sweep lists did not change the version.)
-FORMAT_VERSION = 2
 #: A graph on another provider at fp32 must match the CPU provider's output to this, relative to
 #: its largest value: the exact bound of the parity check (`pointocc parity`), which measures
 #: the CPU provider itself within about 1e-6 of PyTorch.
@@ -88,13 +91,6 @@ MIN_GAIN = 1.05
 #: every `occ` graph on OpenVINO fp32 the frame peaks 0.46 GB above it (0.65 GB in one
 #: `pointocc infer`), past 3 GB; with the projector left on the CPU provider, below it.
 MAX_EXTRA_MB = 256.0
-#: {precision: the providers that run it}.
-PRECISIONS_OF = {
-    prec: tuple(p for p in PROVIDERS if prec in PRECISIONS[p])
-    for prec in {q for qs in PRECISIONS.values() for q in qs}
-}
-#: The name `--provider` takes for this file.
-TUNED = "tuned"
 #: Combinations `tune` measures the memory of, fastest first, before it keeps the CPU provider
 #: everywhere.
 MAX_TRIES = 4
@@ -176,10 +172,6 @@ def candidates(providers: tuple[str, ...] | None = None) -> tuple[list[Placement
     return out, skipped
 
 
-def _name(p: Placement) -> str:
-    return f"{p.provider}:{p.precision}"
-
-
 def measure(
     model_dir: str | Path,
     sweeps: np.ndarray | list[np.ndarray],
@@ -203,7 +195,7 @@ def measure(
     split above `SPLIT_ABOVE` points)."""
     say = log or (lambda line: None)
     sweeps = as_sweeps(sweeps)
-    names = json.dumps([_name(p) for p in placements])
+    names = json.dumps([placement_name(p) for p in placements])
     with tempfile.TemporaryDirectory(prefix="pointocc-tune-") as tmp:
         groups: dict[str, list[tuple[str, int]]] = {}  # {graph: [(calls file, repeat)] by sweep}
         feeds_mb: list[float | None] = []
@@ -262,19 +254,19 @@ def time_graph(
     weights = [repeat] * len(calls) if isinstance(repeat, int) else list(repeat)
     if len(weights) != len(calls):
         raise ValueError(f"{len(weights)} repeat counts for {len(calls)} calls")
-    forms = {_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
-    times: dict[str, list[float]] = {_name(p): [] for p in placements}
+    forms = {placement_name(p): graph_forms({graph: p}, model.forms).get(graph) for p in placements}
+    times: dict[str, list[float]] = {placement_name(p): [] for p in placements}
     rel: dict[str, float] = {}
     threads_rel: dict[str, float | None] = {}
     ref: list[np.ndarray] | None = None
 
     def open_session(p: Placement, n: int | None) -> GraphSession:
-        path = model.graph_path(graph, forms[_name(p)])
+        path = model.graph_path(graph, forms[placement_name(p)])
         return GraphSession(path, model.contracts[graph], n, p, ARENA[graph])
 
     for _ in range(runs):
         for p in placements:
-            k = _name(p)
+            k = placement_name(p)
             session = open_session(p, threads)
             warm = [session.run(f) for f in calls][0]  # the warm-up pass
             # the first round's, copied: onnxruntime's outputs can hold the session's arena
@@ -300,7 +292,7 @@ def time_graph(
         for k, t in times.items()
     }  # fmt: skip
     for k in row:
-        row[k]["speedup"] = round_speedup(times[_name(placements[0])], times[k])
+        row[k]["speedup"] = round_speedup(times[placement_name(placements[0])], times[k])
     return row
 
 
@@ -524,7 +516,7 @@ def tune(
     if not path.parent.is_dir():  # before minutes of measuring, not after
         raise FileNotFoundError(f"cannot write {path}: there is no folder {path.parent}")
     placements, skipped = candidates(providers)
-    say(f"timing {', '.join(map(_name, placements))} on every graph ...")
+    say(f"timing {', '.join(map(placement_name, placements))} on every graph ...")
     measured, measure_mb = measure(model.path, sweeps, placements, runs, threads, say, point_chunk)
     precisions = sorted({p.precision for p in placements}, key=lambda p: p != "fp32")
     peaks: dict[str, float | None] = {}  # {placement as JSON: its frame's peak}
@@ -546,7 +538,7 @@ def tune(
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "manifest_sha256": sha256_file(model.path / MANIFEST),
-        "machine": _machine(placements),
+        "machine": machine_record(placements),
         # a sweep each in "points", "count" and "point_chunk" (None: the projector unsplit)
         "measured_on": {
             "points": sources,
@@ -613,68 +605,3 @@ def format_tune(doc: dict) -> str:
         for r in frame["refused"]:
             lines.append(f"  over the memory bound: {r['placement']}, {mb(r['peak_mb'])}")
     return "\n".join(lines)
-
-
-def _machine(placements: list[Placement]) -> dict:
-    """What a placement depends on besides the model."""
-    return {
-        "cpu": cpu_name(),
-        "cores": os.cpu_count(),
-        "versions": versions({_name(p): p for p in placements}),
-    }
-
-
-def is_tuned(spec: Any) -> bool:
-    """Whether a placement spec names a measured placement: "tuned" or a .json file."""
-    return isinstance(spec, str) and (spec == TUNED or spec.endswith(".json"))
-
-
-def load_tuned(model: ModelDir, spec: str, precision: str | None) -> tuple[dict[str, str], Path]:
-    """({graph: "provider:precision"}, the file) for runs of `model` at `precision` (None: fp32)
-    from "tuned" (the model directory's placement.json) or a file's path; ProviderError, with
-    the command that measures one, where the file is absent, unreadable, or was measured for
-    another export or on another machine."""
-    path = model.path / PLACEMENT_FILE if spec == TUNED else Path(spec)
-    precision = precision or "fp32"
-    remeasure = f"pointocc tune --model {model.path} --points SWEEP"
-    if spec != TUNED:
-        remeasure += f" --out {path}"
-    if not path.is_file():
-        raise ProviderError(f"--provider {spec}: there is no {path}; measure one here: {remeasure}")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise ProviderError(f"{path} is not readable JSON ({err}); re-run {remeasure}") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise ProviderError(f"{path} is not a {FORMAT} file; write one with {remeasure}")
-    if doc.get("format_version") != FORMAT_VERSION:
-        raise ProviderError(
-            f"{path} is format version {doc.get('format_version')!r}, this runtime reads "
-            f"{FORMAT_VERSION}; re-run {remeasure}"
-        )
-    if doc.get("manifest_sha256") != sha256_file(model.path / MANIFEST):
-        raise ProviderError(
-            f"{path} was measured for another export than {model.path / MANIFEST}; re-run "
-            f"{remeasure}"
-        )
-    placements = doc.get("placements", {})
-    entry = placements.get(precision)
-    if not isinstance(entry, dict):
-        raise ProviderError(
-            f"{path} holds placements for {', '.join(placements) or 'no precision'}, not "
-            f"{precision}: none of the providers it measured runs {precision} here; install "
-            f"one that does ({', '.join(PRECISIONS_OF.get(precision, ()))}) and re-run "
-            f"{remeasure}"
-        )
-    machine = doc.get("machine", {})
-    here = _machine([Placement(*v.split(":")) for v in entry.values()])
-    # the versions of onnxruntime and of the plugins this entry uses
-    used = {k: machine.get("versions", {}).get(k) for k in here["versions"]}
-    there = {**machine, "versions": used}
-    for key in ("cpu", "cores", "versions"):
-        if there.get(key) != here[key]:
-            raise ProviderError(
-                f"{path} was measured with {key} {there.get(key)!r}, this machine has "
-                f"{here[key]!r}; re-run {remeasure} here"
-            )
-    return dict(entry), path

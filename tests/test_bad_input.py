@@ -18,8 +18,8 @@ import pytest
 
 from pointocc.cli import main
 from pointocc_runtime import Pipeline, PointBounds, PointsError, check_points
+from pointocc_runtime.labels import NonFiniteLogitsError, labels_from_logits
 from pointocc_runtime.model_dir import MANIFEST, ModelDirError, read_model_dir, sha256_file
-from pointocc_runtime.pipeline import NonFiniteLogitsError, labels_from_logits
 from pointocc_runtime.synthetic import toy_sweep
 
 # -- what a case expects --------------------------------------------------------------------------
