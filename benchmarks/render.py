@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from pointocc.data.synthetic import make_scene
-from pointocc.paint import paint_bev
-from pointocc.paint3d import paint_voxels
-from pointocc.render import render
+from pointocc.viz.paint import paint_bev
+from pointocc.viz.paint3d import paint_voxels
+from pointocc.viz.render import render
 from pointocc_runtime.config import get_config
 
 

@@ -91,7 +91,7 @@ def run_demo(
         log(note)
         picture = None
         if render:
-            from .render import render as draw
+            from .viz.render import render as draw
 
             labels = (
                 pipeline.segment(points) if config.task == "seg" else pipeline.occupancy(points)

@@ -123,7 +123,7 @@ def test_an_all_empty_or_unknown_scene_has_no_training_grid_miou(fill):
 
 def test_the_run_figure_draws_the_training_grid_of_an_occupancy_run():
     pytest.importorskip("matplotlib")
-    from pointocc.plot import run_figure
+    from pointocc.viz.plot import run_figure
 
     train = [{"iter": i, "loss": 1 / i, "ce": 1 / i, "lr": 1e-4, "grad_norm": 1} for i in (1, 2)]
     val = [{"iter": 2 * e, "epoch": e, "task": "occ", "miou": 0.1 * e, "geometry_iou": 0.5,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pointocc.data.synthetic import make_scene
-from pointocc.paint import (
+from pointocc.viz.paint import (
     BACKGROUND,
     CORRECT,
     ERRORS,
@@ -23,8 +23,8 @@ from pointocc.paint import (
     point_palette,
     top_classes,
 )
-from pointocc.paint3d import grid_camera, paint_voxels
-from pointocc.paint_points import paint_points_top, paint_range, point_errors, points_view
+from pointocc.viz.paint3d import grid_camera, paint_voxels
+from pointocc.viz.paint_points import paint_points_top, paint_range, point_errors, points_view
 from pointocc_runtime.config import get_config
 
 NANO = get_config("nano-occ")  # 128 x 128 x 16 voxels of 0.8 x 0.8 x 0.5 m
@@ -189,7 +189,7 @@ def test_point_errors_are_empty_when_labels_agree_and_skip_unlabelled(scene):
 
 
 def test_legend_lists_the_classes_present_and_the_error_colours(scene):
-    from pointocc.render import compose, occupancy_layout
+    from pointocc.viz.render import compose, occupancy_layout
 
     pytest.importorskip("matplotlib")
     gt = scene.occupancy
@@ -206,7 +206,7 @@ def test_legend_lists_the_classes_present_and_the_error_colours(scene):
 
 
 def test_rendered_png_holds_the_panels_colours(scene, tmp_path):
-    from pointocc.render import render
+    from pointocc.viz.render import render
 
     image_io = pytest.importorskip("matplotlib.image")
     gt = scene.occupancy
@@ -224,7 +224,7 @@ def test_rendered_png_holds_the_panels_colours(scene, tmp_path):
 
 
 def test_segmentation_layout_has_top_and_range_views(scene):
-    from pointocc.render import segmentation_layout
+    from pointocc.viz.render import segmentation_layout
 
     layout = segmentation_layout(scene.points, scene.labels, SEG, scene.labels)
     errors = layout.panel("errors, range image").image
@@ -234,7 +234,7 @@ def test_segmentation_layout_has_top_and_range_views(scene):
 
 
 def test_missing_matplotlib_is_one_line_naming_the_extra(monkeypatch):
-    from pointocc.render import require_matplotlib
+    from pointocc.viz.render import require_matplotlib
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     monkeypatch.setitem(sys.modules, "matplotlib.figure", None)

@@ -140,7 +140,7 @@ def _infer_extras(args: argparse.Namespace, config, points, labels) -> dict:
         path = write_occ3d_submission(args.occ3d, args.sample_token, labels, config, calib)
         doc["occ3d"] = {"path": str(path)}
     if args.render:
-        from ..render import render
+        from ..viz.render import render
 
         source = Path(args.points).name if args.points else "a generated sweep"
         title = f"{config.name} ({Path(args.model).name}) on {source}"
@@ -208,7 +208,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         for doc in docs:
             with_throughput(doc, peak=peak)
     if args.plot:
-        from ..plot import plot_bench
+        from ..viz.plot import plot_bench
 
         plot_bench(docs[-1], args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)

@@ -59,7 +59,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _frame_renderer(folder: str, config):
     """on_frame for `eval --render-dir`: one picture per frame, prediction beside ground truth."""
-    from ..render import render, require_matplotlib
+    from ..viz.render import render, require_matplotlib
 
     require_matplotlib()  # fail before the first frame, not after it
     out = Path(folder)

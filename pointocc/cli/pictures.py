@@ -16,7 +16,7 @@ from .options import (
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from ..render_cmd import run_render
+    from ..viz.command import run_render
 
     doc = run_render(args)
     text = f"wrote {doc['png']}: {', '.join(doc['panels'])}"
@@ -25,7 +25,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from ..plot import plot_run
+    from ..viz.plot import plot_run
 
     doc = plot_run(args.run_dir, args.out)
     text = f"wrote {doc['png']} ({doc['iterations']} iterations, {doc['epochs']} epochs)"

@@ -33,7 +33,7 @@ def load_labels(path: str | Path, config: PointOccConfig | None = None) -> np.nd
     if suffix == ".npy":
         array = np.load(path, allow_pickle=False)
         if array.ndim == 2 and array.shape[1] == 4 and config is not None and config.task == "occ":
-            from .data.nuscenes import openoccupancy_dense
+            from ..data.nuscenes import openoccupancy_dense
 
             return openoccupancy_dense(array, config.occ_size)
         return array
@@ -89,7 +89,7 @@ def run_render(args: argparse.Namespace, log=print) -> dict[str, Any]:
     gt = load_labels(args.labels, config) if args.labels else None
     points, name = None, None
     if args.data:
-        from .data.sources import open_source
+        from ..data.sources import open_source
 
         source = open_source(args.data, config, "val")
         if not 0 <= args.frame < len(source):
@@ -99,7 +99,7 @@ def run_render(args: argparse.Namespace, log=print) -> dict[str, Any]:
         if gt is None:
             gt = frame.occupancy if config.task == "occ" else frame.point_labels
     if args.points:
-        from .cli.recording import column_map
+        from ..cli.recording import column_map
 
         points = read_points(args.points, args.format, column_map(args))
         name = Path(args.points).name
