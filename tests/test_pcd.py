@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import shared_file
 
-from pointocc_runtime.recording import pcd
+from pointocc_runtime.recording import lzf as pcd_lzf
 from pointocc_runtime.recording.fields import CloudError, ColumnMap
 from pointocc_runtime.recording.pcd import (
     IDENTITY_VIEWPOINT,
@@ -173,7 +173,7 @@ def test_model_columns_drop_the_nan_row(lidar_files, data):
 def test_compressed_file_without_the_lzf_module(lidar_files, monkeypatch):
     """The pure-Python decoder reads pypcd4's binary_compressed file to the same records."""
     cols, paths = lidar_files
-    monkeypatch.setattr(pcd, "_lzf", None)
+    monkeypatch.setattr(pcd_lzf, "_lzf", None)
     _, records = pcd_records(paths["binary_compressed"])
     for name, values in cols.items():
         np.testing.assert_array_equal(records[name], values, err_msg=name)
@@ -575,7 +575,7 @@ def test_python_lzf_refuses_corrupt_data(packed, size, message):
 
 def test_lzf_module_errors_become_cloud_errors(monkeypatch):
     """The C decoder's failures (too long, undecodable, too short) are CloudErrors too."""
-    monkeypatch.setattr(pcd, "_lzf", pytest.importorskip("lzf"))
+    monkeypatch.setattr(pcd_lzf, "_lzf", pytest.importorskip("lzf"))
     with pytest.raises(CloudError, match="more than the 5 bytes"):
         lzf_decompress(bytes([3]) + b"abcd" + bytes([0x40, 3]), 5)
     with pytest.raises(CloudError, match="does not decode"):

@@ -28,8 +28,8 @@ The data holds WIDTH x HEIGHT points, row after row (an organised cloud's row-ma
 `pcd_records` gives a file's structured records (a read-only view of the bytes for binary data),
 `read_pcd` the model's columns through `fields.cloud_columns` (NaN rows dropped and counted, a
 cloud without intensity refused unless `ColumnMap.fill_intensity` stands in). LZF is decoded by
-the `lzf` module (python-lzf / python-neo-lzf) when it is installed, else by a pure-Python
-decoder here (slower: about 0.2 s for a 5 MB cloud of floats, against 15 ms).
+the `lzf` module (python-lzf / python-neo-lzf) when it is installed, else by the pure-Python
+decoder of `lzf.py` (an order of magnitude slower; docs/performance.md, "Recordings").
 """
 
 from __future__ import annotations
@@ -54,11 +54,7 @@ from .fields import (
     field_list,
     record_dtype,
 )
-
-try:  # a C decoder when installed (pypcd4 pulls python-neo-lzf); the pure-Python one otherwise
-    import lzf as _lzf
-except ImportError:  # pragma: no cover - depends on the environment
-    _lzf = None
+from .lzf import lzf_decompress, lzf_decompress_python  # noqa: F401  (importable from here)
 
 #: The DATA kinds read here.
 DATA_KINDS = ("ascii", "binary", "binary_compressed")
@@ -520,93 +516,3 @@ def _viewpoint(values: dict, name: str) -> tuple[float, ...]:
             "(tx ty tz qw qx qy qz)"
         )
     return pose
-
-
-def lzf_decompress(data: bytes, size: int, *, name: str = "the PCD data") -> bytes:
-    """Decode LZF `data` into exactly `size` bytes: the `lzf` module's C decoder when installed,
-    else `lzf_decompress_python`.
-
-    Raises:
-        CloudError: data that does not decode, or decodes to another size.
-    """
-    if _lzf is None:
-        return lzf_decompress_python(data, size, name=name)
-    try:
-        out = _lzf.decompress(bytes(data), size) if size else b""
-    except ValueError as err:
-        raise CloudError(f"{name}: the LZF data does not decode ({err}): a damaged file") from None
-    if out is None:
-        raise CloudError(
-            f"{name}: the LZF data decodes to more than the {size:,} bytes it says: a damaged file"
-        )
-    if len(out) != size:
-        raise CloudError(
-            f"{name}: the LZF data decodes to {len(out):,} bytes, but says {size:,}: a damaged "
-            "or truncated file"
-        )
-    return out
-
-
-def lzf_decompress_python(data: bytes, size: int, *, name: str = "the PCD data") -> bytes:
-    """Decode LZF (liblzf's format) into exactly `size` bytes, in pure Python.
-
-    The data is a run of items, each opened by a control byte c: c < 32 copies the next c + 1
-    bytes (a literal run); otherwise it repeats `length` bytes that lie `offset` bytes back in
-    the output, length = (c >> 5) + 2 (c >> 5 == 7: plus the next byte), offset = ((c & 31) << 8)
-    + the next byte + 1 (a reference shorter than its length repeats its bytes).
-
-    Raises:
-        CloudError: a run or reference cut off by the data's end, a reference before the
-            output's start, or an output of another size than `size`.
-    """
-    data = bytes(data)
-    out = bytearray()
-    i, end = 0, len(data)
-    while i < end:
-        c = data[i]
-        i += 1
-        if c < 32:
-            run = c + 1
-            if i + run > end:
-                raise CloudError(
-                    f"{name}: an LZF literal run of {run} bytes at byte {i - 1:,} passes the "
-                    f"data's end ({end:,} bytes): damaged or truncated LZF data"
-                )
-            out += data[i : i + run]
-            i += run
-        else:
-            length = c >> 5
-            if length == 7:
-                length += data[i] if i < end else 0
-                i += 1
-            if i >= end:
-                raise CloudError(
-                    f"{name}: an LZF back-reference at byte {end - 1:,} is cut off by the "
-                    "data's end: damaged or truncated LZF data"
-                )
-            back = ((c & 31) << 8) + data[i] + 1
-            i += 1
-            length += 2
-            start = len(out) - back
-            if start < 0:
-                raise CloudError(
-                    f"{name}: an LZF back-reference {back:,} bytes back at output byte "
-                    f"{len(out):,} points before the output's start: damaged LZF data"
-                )
-            if back >= length:
-                out += out[start : start + length]
-            else:  # overlapping: the last `back` bytes repeat
-                reps, rest = divmod(length, back)
-                chunk = out[start:]
-                out += chunk * reps + chunk[:rest]
-        if len(out) > size:
-            raise CloudError(
-                f"{name}: the LZF data decodes to more than the {size:,} bytes it says (byte "
-                f"{i:,} of {end:,}): a damaged file"
-            )
-    if len(out) != size:
-        raise CloudError(
-            f"{name}: the LZF data decodes to {len(out):,} bytes, but says {size:,}: a damaged "
-            "or truncated file"
-        )
-    return bytes(out)
