@@ -15,8 +15,8 @@ from typing import Any
 
 from pointocc_runtime.contract import form_key
 from pointocc_runtime.model_dir import MANIFEST, ModelDir, read_model_dir, sha256_file
+from pointocc_runtime.placement import PLACEMENT_FILE, TUNED, load_tuned
 from pointocc_runtime.providers import ProviderError
-from pointocc_runtime.tune import PLACEMENT_FILE, TUNED, load_tuned
 
 #: Where the exporter's own parity check runs (`pointocc_export.exporter`: Pipeline.from_dir
 #: with the default placement).

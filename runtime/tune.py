@@ -1,20 +1,20 @@
 """A placement measured on this machine: each graph timed on each provider and precision, the
-fastest that keeps its bounds chosen, written next to the model as placement.json.
+fastest that keeps its bounds chosen, written next to the model as placement.json (the file and
+its checks: `placement.py`).
 
     pointocc tune --model DIR --points SWEEP [SWEEP ...]  # writes DIR/placement.json
     pointocc infer --model DIR --points SWEEP --provider tuned [--precision bf16]
 
-`PREFERRED` (`providers`) is one table measured on one machine; which provider wins a graph
-depends on the CPU, its matrix units, the provider's version and the model. `measure` runs every
-graph of one or more real frames (the CPU pipeline's own intermediate results) on every
-candidate placement, alternately so they see the same machine state, and records its median
-time over all the frames and its largest difference from the CPU provider. Several sweeps (a
-key frame and a 10-sweep cloud, a near and a far scene) tune for a mix: a graph whose cost
-grows with the points, as the projector's does, is weighed by all of them. It holds one
-session at a time, in a child process per graph, so tuning needs the memory of the heaviest
-graph on its heaviest candidate: about the frame's own (on `occ`, 2.76 GB to time the backbone
-against 2.69 GB for the frame). `choose` ranks, per run precision, the combinations of
-per-graph candidates by their frame time, each graph's candidate being:
+Why measured, not looked up: `PREFERRED` (`providers`) is one table from one machine, and which
+provider wins a graph depends on the CPU, its matrix units, the provider's version and the
+model. `measure` runs every graph of one or more real frames (the CPU pipeline's own
+intermediate results) on every candidate placement, alternately so they see the same machine
+state, and records its median time over all the frames and its largest difference from the CPU
+provider; several sweeps tune for a mix, a graph whose cost grows with the points weighed by
+all of them. It holds one session at a time, in a child process per graph, so tuning needs the
+memory of the heaviest graph on its heaviest candidate, about the frame's own. `choose` ranks,
+per run precision, the combinations of per-graph candidates by their frame time, each graph's
+candidate being:
 
 - exact where it runs fp32: max_rel against the CPU provider <= `EXACT_MAX_REL` (reduced
   precisions are judged by their labels end to end, `pointocc parity`, not per graph);
@@ -22,20 +22,15 @@ per-graph candidates by their frame time, each graph's candidate being:
   is the default and the reference);
 - the same at one intra-op thread as at the thread count tuned for, bitwise
   (`THREADS_MAX_REL`), at every precision: the CPU provider is, and `pointocc parity` requires
-  identical labels at 1 and 2 threads. OpenVINO's fp32 projector on one AVX2 CPU differs by
-  6e-7 between them, which moves 13 of `occ-t`'s 10.5M labels.
+  identical labels at 1 and 2 threads (a provider whose sums differ between thread counts moves
+  labels: docs/performance.md).
 
-`tune` runs the fastest combination through the whole pipeline in a child process, twice over
-the frames (a stream's steady state: the sessions hold what their first run allocated), and keeps
-it where its peak memory is at most `max_extra_mb` above the CPU provider's everywhere, else
-measures the next (with every `occ` graph on OpenVINO fp32 the frame peaks 0.46 GB above the
-CPU provider's). Memory is measured, not predicted from the graphs' own
-figures: a graph's peak alone says little about the frame's, where the stages' buffers and
-arenas overlap.
-
-The file records the machine (CPU model, core count, onnxruntime and plugin versions) and the
-model directory's manifest hash; `load_tuned` refuses a file measured for another export or on
-another machine, saying to re-run the tuner, rather than run a placement nobody measured here.
+`tune` then runs the fastest combination through the whole pipeline in a child process, twice
+over the frames (a stream's steady state), and keeps it where its peak memory is at most
+`max_extra_mb` above the CPU provider's everywhere, else measures the next: memory is measured,
+not predicted, because a graph's own peak says little about the frame's, where the stages'
+buffers and arenas overlap. The file records the machine and the model directory's manifest
+hash, so that `load_tuned` refuses a placement nobody measured here.
 """
 
 from __future__ import annotations
@@ -55,17 +50,7 @@ import numpy as np
 from .config import PLANES
 from .io import write_atomic
 from .model_dir import MANIFEST, ModelDir, sha256_file
-from .placement import (  # noqa: F401  (the file's names, importable from the tuner too)
-    FORMAT,
-    FORMAT_VERSION,
-    PLACEMENT_FILE,
-    PRECISIONS_OF,
-    TUNED,
-    is_tuned,
-    load_tuned,
-    machine_record,
-    placement_name,
-)
+from .placement import FORMAT, FORMAT_VERSION, PLACEMENT_FILE, machine_record, placement_name
 from .providers import (
     PRECISIONS,
     PROVIDERS,

@@ -13,6 +13,7 @@ from pointocc.cli import main as cli
 from pointocc_runtime.contract import SPLIT_GRAPHS
 from pointocc_runtime.model_dir import read_model_dir
 from pointocc_runtime.pipeline import Pipeline
+from pointocc_runtime.placement import load_tuned
 from pointocc_runtime.preprocess import PointsError
 from pointocc_runtime.providers import Placement, ProviderError
 from pointocc_runtime.synthetic import toy_sweep
@@ -24,7 +25,6 @@ from pointocc_runtime.tune import (
     _save_calls,
     choose,
     format_tune,
-    load_tuned,
     round_speedup,
     settle,
     time_graph,

@@ -221,7 +221,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from pointocc_runtime.tune import MAX_EXTRA_MB, PLACEMENT_FILE, format_tune, tune
+    from pointocc_runtime.placement import PLACEMENT_FILE
+    from pointocc_runtime.tune import MAX_EXTRA_MB, format_tune, tune
 
     from .recording import column_map
 
