@@ -162,3 +162,58 @@ def real_keyframe() -> np.ndarray:
 def real_sweeps() -> np.ndarray:
     path = shared_file("nuscenes_10sweeps", "*.pcd.bin")
     return np.fromfile(path, np.float32).reshape(-1, 5)
+
+
+# -- the commands' model directories and sweep file (test_commands.py, test_bench_command.py)
+
+SEG_STAGES = {"preprocess", "projector", "backbone", "head"}
+OCC_STAGES = SEG_STAGES | {"upsample"}
+
+
+def error_line(err: str, command: str) -> str:
+    """The single `pointocc COMMAND: error: ...` line of stderr (and nothing after it)."""
+    lines = err.strip().splitlines()
+    errors = [i for i, line in enumerate(lines) if line.startswith(f"pointocc {command}: error:")]
+    assert len(errors) == 1, err
+    assert errors[0] == len(lines) - 1, f"the reason should be one line:\n{err}"
+    return lines[errors[0]]
+
+
+def read_nuscenes(path: Path) -> np.ndarray:
+    return np.fromfile(path, np.float32).reshape(-1, 5)
+
+
+def run_json(capsys, argv: list) -> dict:
+    """Run a `--json` subcommand, expect exit 0 and return the one JSON document on stdout."""
+    import json
+
+    from pointocc.cli import main
+
+    assert main([str(a) for a in argv]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def write_points(path: Path, points: np.ndarray) -> Path:
+    points.astype(np.float32).tofile(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def seg_dir(seg_export) -> Path:
+    out, rc, _, stderr = seg_export
+    assert rc == 0, stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def occ_dir(exported) -> Path:
+    return exported("nano-occ")[0]
+
+
+@pytest.fixture(scope="module")
+def sweep_file(tmp_path_factory) -> Path:
+    """A generated 12,000-point nuScenes-format sweep written to disk."""
+    path = tmp_path_factory.mktemp("points") / "generated.pcd.bin"
+    from pointocc_runtime.synthetic import toy_sweep
+
+    return write_points(path, toy_sweep(12_000, seed=3))
