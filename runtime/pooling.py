@@ -1,10 +1,10 @@
 """Max pooling of points into slots as a tree of duplicate-free gathers.
 
 The projector pools point features into (occupied cell, group) slots by max. A scatter with
-reduction does that in one operator, but onnxruntime's ScatterElements(max) runs on one thread at
-about 23 ns per element (2.3 s of the paper occupancy model's 3.6 s projector on a 271k-point
-sweep) and its ScatterND(max) is not thread-safe with repeated indices (microsoft/onnxruntime
-#18048: wrong maxima). Max is associative, so the same maxima come from a tree of gathers:
+reduction does that in one operator, but onnxruntime's ScatterElements(max) runs on one thread
+(most of the paper occupancy model's projector time: docs/graphs.md, "Projector") and its
+ScatterND(max) is not thread-safe with repeated indices (microsoft/onnxruntime #18048: wrong
+maxima). Max is associative, so the same maxima come from a tree of gathers:
 
     level 1: each slot's points (sorted by slot) in runs of ARITY, a run padded with its own first
              point -> one row per run = max of the run's rows

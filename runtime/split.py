@@ -1,7 +1,7 @@
 """The projector over chunks of points, in memory that does not grow with the sweep's activations.
 
 The whole-sweep projector graph holds every point's point-MLP activations and a gather tree as
-wide as the points at once (a frame peaks at 3.4 to 5.7 KB per point, nano-seg to seg). The
+wide as the points at once (kilobytes per point: docs/performance.md, "Memory"). The
 split projector (`pointocc.model.deploy.split`) computes the same planes chunk by chunk:
 
     1. for each batch norm l of the point MLP in turn (its statistics need those of the norms

@@ -27,12 +27,7 @@ Conventions (docs/model.md, "Cylindrical partition" and "Outputs"):
 - Boxes float32 [M, 7] = (x, y, z_bottom, length, width, height, yaw) of the instance classes
   1..10, length along the heading, yaw counter-clockwise from +x (the mmdet3d LiDAR convention).
 
-Measured at the default sizes (512 x 512 x 40 grid, 32 x 1084 rays) on a shared 2-core CPU
-(load average about 1.8), seeds 0..29: 0.10 s per scene on average (0.08-0.13 s), 27.7k-33.1k
-points per scene (median 30.9k; a nuScenes key frame has about 34.7k, a quarter of them within
-1 m of the sensor, which this scene has no ego car to return). A scene's points show 13 classes
-(median; 9-16); the rarest, trailer and barrier, are in 42% and 58% of seeds 0..49, and seeds
-0..9 together cover all 16.
+Its cost and what a scene holds (points, classes per seed): docs/model.md, "Data sources".
 """
 
 from __future__ import annotations

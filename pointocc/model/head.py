@@ -13,8 +13,8 @@ in the backbone graph (`pointocc.model.deploy.encoder`); see docs/graphs.md, "He
 
 Training answers the whole occupancy grid in one call, and there `GridSampling` takes
 `sample`'s place: the same bilinear samples of that fixed, separable grid as two sparse products
-(exact up to rounding; forward and backward 3.9x faster than grid_sample on a CPU for
-`nano-occ`, 6.1x for `occ-t`: `benchmarks/train_step.py`).
+(exact up to rounding, and several times faster than grid_sample forward and backward on a CPU:
+docs/performance.md, "Training runs", `benchmarks/train_step.py`).
 
 State-dict names follow the original `tpv_aggregator` (decoder.{0,2}, classifier).
 """

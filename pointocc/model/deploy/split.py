@@ -2,8 +2,8 @@
 
 The whole-sweep projector (`projector.DeployProjector`) keeps every point's activations of the
 point MLP (64, 128, 256 and C floats, several of them alive at once) and a gather tree as wide
-as the points: a frame of nano-seg peaks at about 3.4 KB per point, of the paper's seg at about
-5.7 KB (docs/performance.md, "Memory"). The split computes the same
+as the points, so a frame's peak grows by kilobytes per point (docs/performance.md, "Memory").
+The split computes the same
 function over chunks of points, in bounded memory:
 
     point_stats{l}  features (n, 10) of one chunk + the statistics of the batch norms before
