@@ -52,13 +52,11 @@ ORT_NAMES = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 #: The graphs a provider name alone places on it, per precision: where it measured faster than the
-#: CPU provider (`python benchmarks/providers.py`; docs/performance.md). Every other graph stays on
-#: cpu. OpenVINO, paper models on real sweeps, fp32 / bf16: backbone 1.37-1.49x / 4.24-4.76x,
-#: projector 1.12-1.89x / 2.14-3.91x, the heads in their native form (`FORM`): point head 1.12x /
-#: 1.53x, grid head 1.94x / 3.27x (its calls take only the table rows they read; given the
-#: frame's whole tables its bf16 was 0.87x). The fp32 projector stays on cpu: its gain costs
-#: 0.7-1.26 GB of peak memory on `occ` (3.35 GB instead of 2.64 GB with `pointocc infer`;
-#: 2.70 GB in bf16). CUDA and TensorRT are unmeasured: every graph they can hold.
+#: CPU provider on the paper models' real sweeps (`python benchmarks/providers.py`; the figures:
+#: docs/performance.md, "Per graph and execution provider"). Every other graph stays on cpu. The
+#: fp32 projector stays on cpu although OpenVINO runs it faster: the gain costs most of a GB of
+#: peak memory on `occ` (docs/performance.md, "Memory"). CUDA and TensorRT are unmeasured: every
+#: graph they can hold.
 ALL_GRAPHS = ("projector", "backbone", "head", "grid_head")
 PREFERRED = {
     ("cpu", "fp32"): ALL_GRAPHS,
@@ -69,11 +67,10 @@ PREFERRED = {
     ("tensorrt", "fp16"): ALL_GRAPHS,
 }
 #: The form of a graph each provider runs where the model directory holds it
-#: (`contract.FORMS`): OpenVINO runs the heads' one-operator softplus as one fused kernel, the
-#: occ grid head 1.7x faster than in the default form's five operators (whose Log it runs at
-#: 6.5 ns a value, against 1.0-1.3 for its Softplus), which onnxruntime's CPU kernels run 2x
-#: faster than the one Softplus (10.5 ns a value; docs/performance.md). Unmeasured providers
-#: run the default form.
+#: (`contract.FORMS`): OpenVINO runs the heads' one-operator softplus as one fused kernel, faster
+#: than the default form's five operators (whose Log it runs slowly), which onnxruntime's CPU
+#: kernels in turn run faster than the one Softplus (docs/performance.md, "Facts about
+#: onnxruntime that shaped the design"). Unmeasured providers run the default form.
 FORM = {"openvino": "native"}
 #: What to install for each provider.
 INSTALL = {
