@@ -16,6 +16,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from pointocc_runtime.config import PLANES, PointOccConfig
 
+from .freeze import freeze as frozen
+from .freeze import learnable_count
 from .model import PointOcc, upsample_tpv
 
 PARTS = {
@@ -100,17 +102,24 @@ def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[A
     return shapes
 
 
-def info(config: PointOccConfig, num_points: int | None = None) -> dict[str, Any]:
-    """The `pointocc info --json` document: {"config", "params", "macs", "shapes"}."""
+def info(
+    config: PointOccConfig, num_points: int | None = None, freeze: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """The `pointocc info --json` document: {"config", "params", "macs", "shapes"}, and with
+    `freeze` (`freeze.parse_freeze`) "learnable": the parameters left to train."""
     n = num_points or DEFAULT_POINTS[config.task]
     with torch.device("meta"):
         model = PointOcc(config)
-    return {
+    doc = {
         "config": config.to_dict(),
         "params": parameter_counts(model),
         "macs": mac_counts(config, n),
         "shapes": boundary_shapes(config, n),
     }
+    if freeze:
+        frozen(model, freeze)
+        doc["learnable"] = {"freeze": list(freeze), "params": learnable_count(model)}
+    return doc
 
 
 def format_info(doc: dict[str, Any]) -> str:
@@ -127,6 +136,9 @@ def format_info(doc: dict[str, Any]) -> str:
     ]
     for part in ("projector", "backbone", "neck", "head", "total"):
         lines.append(f"{part:<10} {doc['params'][part]:>12,} {doc['macs'][part] / 1e9:>10.2f}")
+    if "learnable" in doc:
+        parts = ",".join(doc["learnable"]["freeze"])
+        lines.append(f"learnable with --freeze {parts}: {doc['learnable']['params']:,}")
     lines += ["", "shapes at the graph boundaries:"]
     for name, shape in doc["shapes"].items():
         lines.append(f"  {name:<28} {list(shape)}")

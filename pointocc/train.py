@@ -53,6 +53,7 @@ from .data.augment import (
 )
 from .data.sources import Frame
 from .evaluate import eval_document, evaluate
+from .freeze import freeze, learnable_count, parse_freeze
 from .losses import (
     occupancy_loss_terms,
     segmentation_loss_terms,
@@ -101,6 +102,7 @@ class TrainSettings:
     occ_augment: bool = False  # occupancy grid symmetries (not the original's recipe)
     occ_mix: float = 0.0  # occupancy: chance of a sector swap with another scene (not either)
     ema: float = 0.0  # decay of the weights' moving average; 0: none (not in the original)
+    freeze: tuple[str, ...] = ()  # Swin block weights kept frozen: "attn", "ffn" (`freeze.py`)
     log_every: int = 10
     checkpoint_every: int = 0  # iterations; 0: at the end of each epoch only
 
@@ -243,6 +245,12 @@ class Trainer:
         if imagenet:
             kept = load_imagenet_swin(self.model.lidar_backbone, imagenet)
             self.log(f"ImageNet Swin-T weights from {imagenet} ({len(kept)} entries kept fresh)")
+        if settings.freeze:
+            frozen = freeze(self.model, settings.freeze)
+            self.log(
+                f"frozen: the Swin blocks' {' and '.join(settings.freeze)} weights ({len(frozen)} "
+                f"tensors); {learnable_count(self.model):,} parameters learnable"
+            )
         self.model.to(self.device).train()
         self.ema = WeightAverage(self.model, settings.ema) if settings.ema else None
         self.loss_model = LossModel(self.model).to(self.device)
@@ -251,8 +259,10 @@ class Trainer:
             self.ddp = nn.parallel.DistributedDataParallel(
                 self.loss_model, device_ids=[self.device.index] if self.device.index else None
             )
-        self.optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay
+        self.optimizer = torch.optim.AdamW(  # the frozen parameters are not the optimiser's
+            [p for p in self.model.parameters() if p.requires_grad],
+            lr=settings.lr,
+            weight_decay=settings.weight_decay,
         )
         global_batch = settings.batch * self.world
         self.steps_per_epoch = max(1, len(train_source) // global_batch)
@@ -300,6 +310,12 @@ class Trainer:
             raise ValueError(f"{path} is not a training checkpoint of pointocc; --resume needs one")
         if PointOccConfig.from_json(payload["config"]) != self.config:
             raise ValueError(f"{path} was trained with another config; resume needs the same one")
+        trained = tuple(json.loads(payload.get("settings", "{}")).get("freeze", ()))
+        if trained != self.s.freeze:
+            raise ValueError(
+                f"{path} was trained with --freeze {','.join(trained) or '(none)'}; resume with "
+                f"the same, not {','.join(self.s.freeze) or '(none)'}"
+            )
         averaged = "train_state_dict" in payload
         if averaged != bool(self.ema):
             kept = "keeps a" if averaged else "keeps no"
@@ -499,6 +515,7 @@ def main_train(args, log=print) -> int:
         warmup_iters=args.warmup, seed=args.seed, log_every=args.log_every,
         checkpoint_every=args.checkpoint_every, augment=not args.no_augment,
         occ_augment=args.occ_augment, occ_mix=args.occ_mix, ema=args.ema,
+        freeze=parse_freeze(args.freeze),
         amp={"auto": None, "on": True, "off": False}[args.amp],
     )  # fmt: skip
     train_source = open_source(args.data, config, "train")

@@ -14,6 +14,8 @@ from .options import (
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
+    if args.freeze and (args.bag or args.model):
+        raise ValueError("--freeze counts a config's learnable parameters: give it with --config")
     if args.bag:
         from .recording import bag_info, format_bag_info
 
@@ -26,9 +28,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
         card = model_card(args.model)
         print(json.dumps(card, indent=2) if args.json else format_card(card))
         return 0
+    from ..freeze import parse_freeze
     from ..info import format_info, info
 
-    doc = info(get_config(args.config or "occ"), args.points)
+    doc = info(get_config(args.config or "occ"), args.points, parse_freeze(args.freeze))
     print(json.dumps(doc, indent=2) if args.json else format_info(doc))
     return 0
 
@@ -93,6 +96,11 @@ def add_parsers(sub) -> None:
         default=None,
         help="point count N for the MAC count (default: 250,000 for occ, 34,688 for seg)",
     )
+    p.add_argument(
+        "--freeze", default=None, metavar="PARTS",
+        help="also count the parameters left to train with the Swin blocks' attn, ffn or "
+        "attn,ffn weights frozen (train --freeze)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=_cmd_info)
 

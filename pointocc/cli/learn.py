@@ -97,6 +97,11 @@ def add_parsers(sub) -> None:
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of weights, data order, augmentation")
     p.add_argument("--imagenet", default=None, help="local ImageNet Swin-T weights file")
+    p.add_argument(
+        "--freeze", default=None, metavar="PARTS",
+        help="keep the Swin blocks' attn, ffn or attn,ffn weights frozen (the paper's ablation; "
+        "default: everything learnt)",
+    )  # fmt: skip
     p.add_argument("--resume", default=None, help="checkpoint to continue from (e.g. OUT/last.pt)")
     p.add_argument("--checkpoint-every", type=int, default=0, help="iterations (0: per epoch)")
     p.add_argument("--log-every", type=int, default=10, help="print a loss line every N iterations")
