@@ -188,25 +188,26 @@ def test_deployed_graphs_use_no_reducing_scatter_and_no_grid_sample(exported, na
         assert "GridSample" not in ops and "Resize" not in ops or g == "backbone", (g, ops)
 
 
-def test_onnxruntime_fuses_the_backbone_gelu(exported):
+def test_onnxruntime_fuses_the_backbone_gelu(exported, tmp_path):
     """The deployed Swin's GELU is written in the operator order onnxruntime fuses into one Gelu
-    kernel; the fusion is what makes it fast, so losing it is a regression."""
+    kernel; the fusion is what makes it fast, so losing it is a regression. (The optimised graph
+    goes to the test's own folder: the shared export's folder must hold the export alone.)"""
     path, model = exported("nano-seg")
     options = ort.SessionOptions()
-    options.optimized_model_filepath = str(path.parent / "backbone.optimized.onnx")
+    options.optimized_model_filepath = str(tmp_path / "backbone.optimized.onnx")
     ort.InferenceSession(str(path / "backbone.onnx"), options, providers=["CPUExecutionProvider"])
     ops = [n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node]
     blocks = sum(model.config.depths)  # one FFN each, run on each of the three planes
     assert "Erf" not in ops and ops.count("Gelu") == 3 * blocks
 
 
-def test_onnxruntime_runs_the_ffn_in_its_blocked_convolution_layout(exported):
+def test_onnxruntime_runs_the_ffn_in_its_blocked_convolution_layout(exported, tmp_path):
     """`ConvFFN` pays only if onnxruntime keeps conv -> Gelu -> conv in its NCHWc layout and folds
     the transposes around them into channels-last reorders: every Gelu sits between two blocked
     convolutions, and no Transpose is left next to one."""
     path, model = exported("nano-occ")
     options = ort.SessionOptions()
-    options.optimized_model_filepath = str(path.parent / "backbone.nchwc.onnx")
+    options.optimized_model_filepath = str(tmp_path / "backbone.nchwc.onnx")
     ort.InferenceSession(str(path / "backbone.onnx"), options, providers=["CPUExecutionProvider"])
     nodes = onnx.load(options.optimized_model_filepath).graph.node
     producer = {o: n for n in nodes for o in n.output}
