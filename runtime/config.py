@@ -354,6 +354,21 @@ PRESETS: dict[str, PointOccConfig] = {
         point_channels=256,
         groups=16,
     ),
+    # Paper Table 4 (segmentation, TPV resolution): the half and quarter partitions, all else
+    # seg's. At (120, 90, 8) seg's K = 16 groups are more than the 8 z cells (a group of 0 cells,
+    # which the original's int(size / K) divides by); the paper does not say which K it ran
+    # there, so seg-t takes K = 8, the most its z axis holds.
+    "seg-s": PointOccConfig(
+        name="seg-s", task="seg", grid_size=(240, 180, 16), point_channels=256, groups=16
+    ),
+    "seg-t": PointOccConfig(
+        name="seg-t", task="seg", grid_size=(120, 90, 8), point_channels=256, groups=8
+    ),
+    # Paper Table 5 (segmentation, spatial group pooling): K = 1 (each plane pools its whole
+    # axis) and K = 4 groups, all else seg's (K = 16). K sets the projector's plane MLP input
+    # (K x C), so the parameter counts differ from seg's; the state-dict names do not.
+    "seg-k1": PointOccConfig(name="seg-k1", task="seg", point_channels=256, groups=1),
+    "seg-k4": PointOccConfig(name="seg-k4", task="seg", point_channels=256, groups=4),
     # Tiny variants for CI and CPU training. They keep every code path of the paper configs:
     # a dropped group remainder (seg: phi 44 / 8 -> 5, drops 4 cells),
     # window padding (no size is a multiple of 7) and shift masks (sizes above the window), FPN.

@@ -37,6 +37,38 @@ def test_paper_presets_match_the_spec():
     assert occ.occ_coarse_size == (256, 256, 20)
 
 
+@pytest.mark.parametrize(
+    "name, grid, groups",
+    [("seg-s", (240, 180, 16), 16), ("seg-t", (120, 90, 8), 8), ("seg-k1", (480, 360, 32), 1),
+     ("seg-k4", (480, 360, 32), 4)],
+)  # fmt: skip
+def test_the_segmentation_ablations_change_only_their_row(name, grid, groups):
+    """Each preset of the paper's resolution and group-size tables is seg with its row's
+    partition or K, nothing else."""
+    config = get_config(name)
+    assert (config.grid_size, config.groups) == (grid, groups)
+    assert config == get_config("seg").replace(name=name, grid_size=grid, groups=groups)
+    assert min(config.group_size(a) for a in range(3)) >= 1
+
+
+def test_the_group_count_sets_the_plane_mlp_width_and_nothing_else():
+    """K changes the projector's plane MLP input (K x C) only: the same state-dict names, fewer
+    parameters in exactly those weights."""
+    import torch
+
+    from pointocc.model import PointOcc
+
+    with torch.device("meta"):
+        full, k4 = PointOcc(get_config("seg")), PointOcc(get_config("seg-k4"))
+    a, b = full.state_dict(), k4.state_dict()
+    assert list(a) == list(b)
+    changed = sorted(k for k in a if a[k].shape != b[k].shape)
+    # the first layer of each plane's MLP reads K groups of C = 256 channels
+    assert changed == [f"lidar_tokenizer.mlp_{p}.0.weight" for p in ("xy", "yz", "zx")]
+    for k in changed:
+        assert tuple(a[k].shape) == (256, 16 * 256) and tuple(b[k].shape) == (256, 4 * 256)
+
+
 def test_derived_plane_and_stage_shapes():
     occ = get_config("occ")
     assert occ.plane_shape("hw") == (480, 360)

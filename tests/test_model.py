@@ -297,9 +297,10 @@ def test_full_occupancy_model_on_a_real_10_sweep_cloud():
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (DATA / "nuscenes_keyframe").is_dir(), reason="shared/data absent")
-def test_full_segmentation_model_on_a_real_key_frame():
+@pytest.mark.parametrize("name", ["seg", "seg-s", "seg-t", "seg-k1", "seg-k4"])
+def test_full_segmentation_model_on_a_real_key_frame(name):
     torch.manual_seed(0)
-    config = get_config("seg")
+    config = get_config(name)
     model = PointOcc(config).eval()
     points = read_pcd_bin(next((DATA / "nuscenes_keyframe").glob("*.pcd.bin")))
     with torch.no_grad():
