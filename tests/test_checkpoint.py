@@ -130,6 +130,21 @@ def test_save_and_load_round_trip_keeps_config_and_weights(tmp_path):
         assert torch.equal(a, b), k
 
 
+def test_a_checkpoint_of_one_variant_is_refused_for_another_naming_both(tmp_path):
+    """The quarter partition has the same weight shapes (the partition sizes no weight), so only
+    the configs tell them apart: a checkpoint loads into its own variant only."""
+    torch.manual_seed(0)
+    model = PointOcc(get_config("nano-seg"))
+    path = tmp_path / "nano-seg.pt"
+    save_checkpoint(model, str(path))
+    other = get_config("nano-seg").replace(name="nano-seg-t", grid_size=(32, 22, 8))
+    assert PointOcc(other).load_original(torch.load(path, weights_only=True)) is None  # fits
+    with pytest.raises(CheckpointError, match="holds a 'nano-seg' model, not 'nano-seg-t' "
+                       r"\(they differ in grid_size, name\)"):  # fmt: skip
+        load_checkpoint(str(path), other)
+    assert load_checkpoint(str(path), get_config("nano-seg")).config == get_config("nano-seg")
+
+
 def test_original_checkpoint_without_config_needs_one(tmp_path):
     config = get_config("nano-occ")
     path = tmp_path / "epoch_24.pth"

@@ -236,6 +236,15 @@ def load_checkpoint(path: str, config: PointOccConfig | None = None) -> PointOcc
                 "pass the config it was trained with, e.g. --config occ"
             )
         config = PointOccConfig.from_json(payload["config"])
+    elif "config" in payload:
+        saved = PointOccConfig.from_json(payload["config"])
+        if saved != config:
+            fields = sorted(k for k, v in saved.to_dict().items() if config.to_dict()[k] != v)
+            raise CheckpointError(
+                f"{path} holds a {saved.name!r} model, not {config.name!r} (they differ in "
+                f"{', '.join(fields)}); load it with its own config (--config {saved.name}, or "
+                "no --config where the command reads it from the checkpoint)"
+            )
     model = PointOcc(config)
     model.load_original(payload)
     return model
