@@ -209,25 +209,9 @@ class Recording:
             **self.columns.describe(),
         }
 
-    def _open(self):
-        AnyReader, AnyReaderError = _rosbags()
-        _check_container(self.path)
-        try:
-            reader = AnyReader([self.path])
-            reader.open()
-        except (AnyReaderError, OSError, KeyError, ValueError) as err:
-            hint = ""
-            if "end magic" in str(err):
-                hint = (
-                    " (an MCAP cut short, e.g. by a recorder that crashed, can be mended with "
-                    "the mcap command line: mcap recover IN -o OUT)"
-                )
-            raise RecordingError(f"cannot read the recording {self.path}: {err}{hint}") from None
-        return reader, AnyReaderError
-
     def _messages(self) -> Iterator[tuple[int, int, Any]]:
         """(index, log time ns, message) of each cloud, deserialised one at a time."""
-        reader, AnyReaderError = self._open()
+        reader, AnyReaderError = _open(self.path)
         try:
             connections = [c for c in reader.connections if c.topic == self.topic]
             if not connections:  # (an empty filter would read every topic)
@@ -294,6 +278,25 @@ class Recording:
         raise RecordingError(f"{self.path}: the recording ended before cloud {index}")
 
 
+def _open(path: Path):
+    """rosbags' AnyReader opened on the recording, and its error type; RecordingError for a file
+    that is not one (with a hint for an MCAP cut short)."""
+    AnyReader, AnyReaderError = _rosbags()
+    _check_container(path)
+    try:
+        reader = AnyReader([path])
+        reader.open()
+    except (AnyReaderError, OSError, KeyError, ValueError) as err:
+        hint = ""
+        if "end magic" in str(err):
+            hint = (
+                " (an MCAP cut short, e.g. by a recorder that crashed, can be mended with "
+                "the mcap command line: mcap recover IN -o OUT)"
+            )
+        raise RecordingError(f"cannot read the recording {path}: {err}{hint}") from None
+    return reader, AnyReaderError
+
+
 def _check_container(path: Path) -> None:
     """A .bag file, a .mcap file or a ROS 2 bag folder, else RecordingError saying which."""
     if path.is_dir():
@@ -314,8 +317,7 @@ def recording_topics(path: str | Path) -> tuple[list[TopicInfo], dict[str, Any]]
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no recording at {path}")
-    recording = Recording(path, "", [], TransformTree(), [])
-    reader, _ = recording._open()
+    reader, _ = _open(path)
     try:
         topics = _topics(reader)
         summary = {
@@ -430,8 +432,7 @@ def open_recording(
     if not (max_pose_gap_s > 0 and np.isfinite(max_pose_gap_s)):
         raise RecordingError(f"max_pose_gap_s must be > 0 seconds, found {max_pose_gap_s!r}")
     tree = TransformTree(max_pose_gap_s)
-    recording = Recording(path, "", [], tree, [])
-    reader, AnyReaderError = recording._open()
+    reader, AnyReaderError = _open(path)
     try:
         topics = _topics(reader)
         chosen = _pick_topic(path, topics, topic)
