@@ -22,7 +22,7 @@ from .options import (
     read_sweep,
     threads_arg,
 )
-from .recording import add_column_options, add_recording_options
+from .recording import add_column_options, add_recording_options, column_map
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -223,8 +223,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_tune(args: argparse.Namespace) -> int:
     from pointocc_runtime.placement import PLACEMENT_FILE
     from pointocc_runtime.tune import MAX_EXTRA_MB, format_tune, tune
-
-    from .recording import column_map
 
     providers = tuple(p.strip() for p in args.providers.split(",")) if args.providers else None
     if args.runs < 1:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from pointocc_runtime.recording.fields import DEFAULT_COLUMNS, ColumnMap
+from pointocc_runtime.recording.fields import ColumnMap
 
 from .. import __version__
 
@@ -173,7 +173,6 @@ def check_out_mcap(path: str | None, bag: str | None) -> None:
 
 
 __all__ = [
-    "DEFAULT_COLUMNS",
     "mcap_results",
     "add_column_options",
     "add_recording_options",
