@@ -154,6 +154,54 @@ def coarse_fit_labels(coarse_labels: np.ndarray, num_classes: int, ratio: int) -
     return occupancy_labels(one_hot, ratio).numpy()
 
 
+class Scorer:
+    """The benchmark's confusion matrices, summed one frame's prediction at a time: what
+    `evaluate` and the scoring of `pointocc predict`'s outputs (`pointocc.predict.score`) share,
+    so the two give the same numbers for the same labels."""
+
+    def __init__(self, config, coarse_fit: bool = False):
+        self.config, self.coarse_fit = config, coarse_fit
+        self.occ = config.task == "occ"
+        self.cm = ConfusionMatrix(config.num_classes)
+        self.cm_train = ConfusionMatrix(config.num_classes)
+        self.cm_fit = ConfusionMatrix(config.num_classes)
+
+    def add(self, frame, pred: np.ndarray, coarse_argmax: np.ndarray | None = None) -> None:
+        """One frame: seg labels uint8 [N], or occ's full-grid labels uint8 (X, Y, Z) and the
+        argmax of the coarse logits uint8 (X/r, Y/r, Z/r) (None at ratio 1: the labels)."""
+        config = self.config
+        self.check(frame)
+        if not self.occ:
+            self.cm.update(pred, frame.point_labels)
+            return
+        known = frame.occupancy != 255
+        self.cm.update(pred, frame.occupancy, mask=known)
+        target = training_labels(frame.occupancy, config.occ_coarse_ratio)
+        coarse = pred if coarse_argmax is None else coarse_argmax
+        self.cm_train.update(coarse, target, mask=target != 255)
+        if self.coarse_fit:
+            fit = coarse_fit_labels(target, config.num_classes, config.occ_coarse_ratio)
+            self.cm_fit.update(fit, frame.occupancy, mask=known)
+
+    def check(self, frame) -> None:
+        """Raise unless the frame has the ground truth this task scores against."""
+        if self.occ and frame.occupancy is None:
+            raise ValueError(f"frame {frame.name} has no occupancy labels to evaluate against")
+        if not self.occ and frame.point_labels is None:
+            raise ValueError(f"frame {frame.name} has no point labels to evaluate against")
+
+    def result(self) -> dict[str, Any]:
+        if self.occ:
+            result = openoccupancy_metrics(self.cm)
+            result["training_grid"] = _grid_summary(openoccupancy_metrics(self.cm_train))
+            if self.coarse_fit:
+                result["coarse_fit"] = _grid_summary(openoccupancy_metrics(self.cm_fit))
+            return result
+        if tuple(self.config.class_names) == NUSCENES16_CLASSES:
+            return lidarseg_metrics(self.cm)
+        return point_metrics(self.cm, self.config.class_names)
+
+
 def evaluate(
     model: PointOcc | Pipeline,
     source: Sequence,
@@ -170,44 +218,23 @@ def evaluate(
     module docstring)."""
     config = model.config
     check_views(views, config)
-    onnx = isinstance(model, Pipeline)
-    occ = config.task == "occ"
-    run = pipeline_predict if onnx else predict
+    run = pipeline_predict if isinstance(model, Pipeline) else predict
     if views > 1:
         run = partial(predict_views, views=views)
-    cm = ConfusionMatrix(config.num_classes)
-    if occ:
-        cm_train, cm_fit = ConfusionMatrix(config.num_classes), ConfusionMatrix(config.num_classes)
+    scorer = Scorer(config, coarse_fit)
     for i in range(len(source)):
         frame = source[i]
-        if occ and frame.occupancy is None:
-            raise ValueError(f"frame {frame.name} has no occupancy labels to evaluate against")
-        if config.task == "seg" and frame.point_labels is None:
-            raise ValueError(f"frame {frame.name} has no point labels to evaluate against")
-        if occ:
+        scorer.check(frame)  # before the work of a prediction
+        if config.task == "occ":
             pred, coarse = run(model, frame.points, return_coarse=True)
-            known = frame.occupancy != 255
-            cm.update(pred, frame.occupancy, mask=known)
-            target = training_labels(frame.occupancy, config.occ_coarse_ratio)
-            cm_train.update(coarse.argmax(0).astype(np.uint8), target, mask=target != 255)
-            if coarse_fit:
-                fit = coarse_fit_labels(target, config.num_classes, config.occ_coarse_ratio)
-                cm_fit.update(fit, frame.occupancy, mask=known)
+            scorer.add(frame, pred, coarse.argmax(0).astype(np.uint8))
         else:
             pred = run(model, frame.points)
-            cm.update(pred, frame.point_labels)
+            scorer.add(frame, pred)
         if on_frame is not None:
             on_frame(frame, pred)
         log(f"  eval {i + 1}/{len(source)}")
-    if occ:
-        result = openoccupancy_metrics(cm)
-        result["training_grid"] = _grid_summary(openoccupancy_metrics(cm_train))
-        if coarse_fit:
-            result["coarse_fit"] = _grid_summary(openoccupancy_metrics(cm_fit))
-        return result
-    if tuple(config.class_names) == NUSCENES16_CLASSES:
-        return lidarseg_metrics(cm)
-    return point_metrics(cm, config.class_names)
+    return scorer.result()
 
 
 def _grid_summary(result: dict[str, Any]) -> dict[str, Any]:

@@ -43,8 +43,13 @@ def main(model_dir: str) -> int:
         rc = cli(["bench", "--model", model_dir, "--points", str(sweep), "--runs", "2"])
         assert rc == 0, rc
         recordings(model_dir, pipeline, Path(tmp))
+        predict(model_dir, pipeline, Path(tmp))
     assert "torch" not in sys.modules
-    print("runtime without torch: segment, infer, bench, PCD and recordings work on", model_dir)
+    print(
+        "runtime without torch: segment, infer, bench, PCD, recordings and predict (serial and on"
+        " Ray workers) work on",
+        model_dir,
+    )
     return 0
 
 
@@ -81,6 +86,34 @@ def recordings(model_dir: str, pipeline, tmp: Path) -> None:
         pipeline.stream(open_recording(out, "/pointocc/points"), on_frame=again.append)
         for frame, f in zip(again, frames):
             assert np.array_equal(frame.labels, pipeline.segment(f.points))
+
+
+def predict(model_dir: str, pipeline, tmp: Path) -> None:
+    """`pointocc predict` over generated scenes, serially and on two Ray actors (the `cluster`
+    extra is installed here): the same bytes either way, each the pipeline's own labels, and a
+    rerun skips every frame."""
+    from pointocc.cli import main as cli
+    from pointocc.data.sources import open_source
+    from pointocc.predict.outputs import output_name
+
+    serial, ray = tmp / "predict-serial", tmp / "predict-ray"
+    assert (
+        cli(["predict", "--model", model_dir, "--data", "synthetic:3", "--out", str(serial)]) == 0
+    )
+    rc = cli(["predict", "--model", model_dir, "--data", "synthetic:3", "--out", str(ray),
+              "--workers", "2", "--threads", "1"])  # fmt: skip
+    assert rc == 0, rc
+    frames = open_source("synthetic:3", pipeline.config, "val")
+    for frame in frames:
+        name = output_name(frame.name, "seg")
+        assert (serial / name).read_bytes() == (ray / name).read_bytes(), name
+        labels = np.fromfile(serial / name, np.uint8)
+        assert np.array_equal(labels, pipeline.segment(frame.points)), name
+    before = (serial / "manifest.jsonl").read_bytes()
+    assert (
+        cli(["predict", "--model", model_dir, "--data", "synthetic:3", "--out", str(serial)]) == 0
+    )
+    assert (serial / "manifest.jsonl").read_bytes() == before  # nothing redone, nothing appended
 
 
 if __name__ == "__main__":

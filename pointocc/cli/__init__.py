@@ -3,6 +3,7 @@
     info.py      info (a config, a model directory or a recording), demo
     deploy.py    export, infer, parity, bench, tune
     learn.py     train, eval
+    predict.py   predict (a whole source, serially or on Ray workers)
     pictures.py  render, plot
     stream.py    stream
     options.py   the option types and groups several commands share
@@ -22,10 +23,10 @@ from pointocc_runtime.config import ConfigError
 from pointocc_runtime.preprocess import PointsError
 
 from .. import __version__
-from . import deploy, info, learn, pictures, stream
+from . import deploy, info, learn, pictures, predict, stream
 
 #: The families in the order `pointocc --help` lists their commands.
-FAMILIES = (info, deploy, learn, pictures, stream)
+FAMILIES = (info, deploy, learn, predict, pictures, stream)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +49,7 @@ EXTRAS = {
     "onnxruntime_ep_openvino": "openvino",
     "rosbags": "ros",
     "mcap": "ros",
+    "ray": "cluster",
 }
 
 

@@ -23,6 +23,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.predictions:
+        return _eval_predictions(args)
+    if args.compare:
+        raise ValueError("--compare DIR2 compares two `pointocc predict` folders: give the first "
+                         "as --predictions DIR")  # fmt: skip
+    if not args.data:
+        raise ValueError("--data SPEC names the frames to score (see --help)")
     from ..data.sources import open_source
     from ..evaluate import eval_document, evaluate
     from ..metrics import format_table, save_json
@@ -54,6 +61,56 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.model:
         doc["runtime"] = model.describe()
     print(json.dumps(doc, indent=2) if args.json else format_table(result))
+    return 0
+
+
+def _eval_predictions(args: argparse.Namespace) -> int:
+    """eval --predictions DIR [--compare DIR2]: scores from `pointocc predict`'s outputs."""
+    from ..data.sources import open_source
+    from ..evaluate import eval_document
+    from ..metrics import format_table, save_json
+    from ..predict import manifest
+    from ..predict.score import compare_predictions, format_comparison, score_predictions
+    from ..progress import progress_log
+
+    if args.model or args.checkpoint:
+        raise ValueError("--predictions scores a `pointocc predict` folder; leave out --model "
+                         "and --checkpoint (the folder's manifest names its model)")  # fmt: skip
+    if args.render_dir or args.tta != 1 or args.provider != "cpu" or args.precision != "fp32":
+        raise ValueError("--render-dir, --tta, --provider and --precision apply to a model "
+                         "that runs; --predictions reads labels already written")  # fmt: skip
+    docs = {}
+    if args.data:
+        for folder in (args.predictions, args.compare):
+            if folder is None:
+                continue
+            held = manifest.read(folder)
+            source = open_source(args.data, held.config, args.split)
+            with progress(args, "eval", len(source)) as bar:
+                log = progress_log(bar, args.json, notes=False)
+                result = score_predictions(folder, source, args.coarse_fit, log=log)
+            doc = eval_document(result, held.task)
+            doc.update(split=args.split, tta_views=1, predictions=str(folder),
+                       runtime=held.header["model"])  # fmt: skip
+            docs[folder] = (result, doc)
+    elif not args.compare:
+        raise ValueError("--data SPEC names the frames to score the predictions against")
+    comparison = compare_predictions(args.predictions, args.compare) if args.compare else None
+    if args.save and docs:
+        save_json(docs[args.predictions][0], args.save)
+    if args.json:
+        if comparison is None:
+            print(json.dumps(docs[args.predictions][1], indent=2))
+        else:
+            out = {"comparison": comparison}
+            if docs:
+                out["first"], out["second"] = docs[args.predictions][1], docs[args.compare][1]
+            print(json.dumps(out, indent=2))
+        return 0
+    for folder, (result, _) in docs.items():
+        print(f"{folder}:\n{format_table(result)}")
+    if comparison is not None:
+        print(format_comparison(comparison, args.predictions, args.compare))
     return 0
 
 
@@ -133,7 +190,18 @@ def add_parsers(sub) -> None:
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--checkpoint", help="a PyTorch checkpoint (`pointocc train`)")
     which.add_argument("--model", help="an exported model directory (its ONNX pipeline)")
-    p.add_argument("--data", required=True, help=f"evaluation source: {sources}")
+    which.add_argument(
+        "--predictions", metavar="DIR",
+        help="the outputs of `pointocc predict --out DIR`, scored without running a model "
+        "(the same numbers as --model on the same frames)",
+    )  # fmt: skip
+    p.add_argument(
+        "--compare", metavar="DIR2",
+        help="with --predictions: the label agreement and per-class IoU of DIR against DIR2 "
+        "(two deployments, e.g. fp32 and bf16) over every frame both predicted; with --data "
+        "each is also scored",
+    )  # fmt: skip
+    p.add_argument("--data", default=None, help=f"evaluation source: {sources}")
     p.add_argument(
         "--split", choices=("val", "train"), default="val",
         help="the source's split: val (default: held-out scenes, synthetic seeds from "
