@@ -16,6 +16,7 @@ from typing import Any
 from pointocc_runtime.config import PointOccConfig
 from pointocc_runtime.synthetic import toy_sweep
 
+from .data.sources import SYNTHETIC_VAL_SEED
 from .data.synthetic import make_scene
 
 #: The paper-size models' speed-ups over PyTorch eager on the reference machine of
@@ -27,10 +28,13 @@ PAPER_SPEEDUPS = {"occ": (1.91, 5.29), "seg": (1.40, 5.20)}
 def demo_scene(config: PointOccConfig, seed: int, num_points: int | None):
     """(points, ground truth or None): a procedural street seen by the simulated 32-beam LiDAR
     (about 31k points) with its labels on the config's grid or points, or a toy sweep of exactly
-    `num_points` points (no labels) when a count is asked for."""
+    `num_points` points (no labels) when a count is asked for. The street is held-out scene
+    `seed` (`--data synthetic`'s validation seeds), which no training run and no zoo model saw."""
     if num_points:
         return toy_sweep(num_points, seed=seed), None
-    scene = make_scene(seed, occ_size=config.occ_size, occ_range=config.occ_range)
+    scene = make_scene(
+        SYNTHETIC_VAL_SEED + seed, occ_size=config.occ_size, occ_range=config.occ_range
+    )
     return scene.points, scene.occupancy if config.task == "occ" else scene.labels
 
 
@@ -52,14 +56,16 @@ def run_demo(
     num_points: int | None = None,
     seed: int = 0,
     checkpoint: str | None = None,
+    weights: dict[str, Any] | None = None,
     repeats: int = 3,
     runs: int = 3,
     log: Callable[[str], None] = print,
     render: str | None = None,
 ) -> dict[str, Any]:
     """Export, run, compare and time, and draw the prediction beside the scene's ground truth
-    into the PNG `render` (None: no picture); returns {"config", "model_dir", "parity",
-    "bench", "speedup_note", "render"}."""
+    into the PNG `render` (None: no picture); `weights` says what `checkpoint` is (its "name"
+    titles the picture; default: the file's name). Returns {"config", "weights", "model_dir",
+    "parity", "bench", "speedup_note", "render"}."""
     from pointocc_export.exporter import export_model
     from pointocc_export.parity import format_parity, parity
     from pointocc_export.timing import torch_frame_timer
@@ -73,14 +79,21 @@ def run_demo(
             "are real, the labels are meaningless",
             file=sys.stderr,
         )
-    model, weights = build_model(config, checkpoint, seed)
+    if weights is None:
+        weights = (
+            {"source": "checkpoint", "name": Path(checkpoint).name}
+            if checkpoint
+            else {"source": "fresh", "name": "fresh random weights"}
+        )
+    model, record = build_model(config, checkpoint, seed)
     tmp = None if out else tempfile.mkdtemp(prefix="pointocc-demo-")
     model_dir = Path(out) if out else Path(tmp) / config.name
     try:
         log(f"== export {config.name} -> {model_dir}")
-        export_model(model, model_dir, weights=weights, log=log)
+        export_model(model, model_dir, weights=record, log=log)
         points, truth = demo_scene(config, seed, num_points)
-        log(f"\n== parity on a generated {len(points):,}-point street scene")
+        kind = "held-out street scene" if truth is not None else "toy sweep"
+        log(f"\n== parity on a generated {len(points):,}-point {kind}")
         parity_doc = parity(model, model_dir, points, repeats=repeats, log=log)
         log(format_parity(parity_doc))
         log(f"\n== timings ({runs} runs, onnxruntime and PyTorch eager alternating)")
@@ -96,8 +109,7 @@ def run_demo(
             labels = (
                 pipeline.segment(points) if config.task == "seg" else pipeline.occupancy(points)
             )
-            weights = "fresh random weights" if not checkpoint else Path(checkpoint).name
-            title = f"{config.name} ({weights}) on a generated street scene"
+            title = f"{config.name} ({weights['name']}) on a generated {kind}"
             picture = draw(render, config, labels, truth, points, title)
             log(f"\n== picture: {render}")
     finally:
@@ -105,6 +117,7 @@ def run_demo(
             shutil.rmtree(tmp, ignore_errors=True)
     return {
         "config": config.name,
+        "weights": weights,
         "model_dir": str(model_dir) if out else None,
         "parity": parity_doc,
         "bench": bench_doc,

@@ -27,6 +27,47 @@ PARTS = {
     "head": "tpv_aggregator",
 }
 
+#: The paper's LiDAR-segmentation ablation rows (nuScenes val mIoU), by preset and frozen parts.
+PAPER_ROWS: dict[tuple[str, tuple[str, ...]], tuple[str, float]] = {
+    ("seg", ()): ("the final model: three planes, (480, 360, 32), K 16, ImageNet-1K", 77.9),
+    ("seg-s", ()): ("TPV resolution (240, 180, 16)", 75.7),
+    ("seg-t", ()): ("TPV resolution (120, 90, 8)", 70.5),
+    ("seg-k1", ()): ("group size K 1", 77.3),
+    ("seg-k4", ()): ("group size K 4", 77.5),
+    ("seg", ("attn",)): ("frozen ATTN (24M learnable)", 76.9),
+    ("seg", ("ffn",)): ("frozen FFN (15M learnable)", 75.5),
+    ("seg", ("attn", "ffn")): ("frozen ATTN and FFN (7M learnable)", 70.8),
+}
+
+#: The backbone-initialisation rows: `seg` trained from each start, by its `--imagenet` option.
+INIT_ROWS = (
+    ("random", 72.6, ""),
+    ("ImageNet-1K", 77.9, " --imagenet swin_tiny_patch4_window7_224.pth"),
+    ("ImageNet-21K", 77.4, " --imagenet swin_tiny_patch4_window7_224_22k.pth"),
+)
+
+
+def paper_row(config: PointOccConfig, freeze: tuple[str, ...] = ()) -> dict[str, Any] | None:
+    """The paper's ablation row of `config` under `freeze`: {"row", "miou", "data", "train"},
+    and for `seg` unfrozen "init": the backbone-initialisation rows, each with its command."""
+    found = PAPER_ROWS.get((config.name, freeze))
+    if found is None:
+        return None
+    flags = f" --freeze {','.join(freeze)}" if freeze else ""
+    train = (
+        f"pointocc train --config {config.name} --data nuscenes:DATAROOT --imagenet "
+        f"swin_tiny_patch4_window7_224.pth{flags} --out runs/{config.name}"
+    )
+    row = {"row": found[0], "miou": found[1], "data": "nuScenes lidarseg val", "train": train}
+    if (config.name, freeze) == ("seg", ()):
+        base = train.split(" --imagenet ")[0]
+        row["init"] = [
+            {"row": f"backbone init {name}", "miou": miou, "train": f"{base}{flag} --out runs/seg"}
+            for name, miou, flag in INIT_ROWS
+        ]
+    return row
+
+
 #: Point counts of a typical nuScenes input: key frame + 10 sweeps (occupancy), key frame (seg).
 DEFAULT_POINTS = {"occ": 250_000, "seg": 34_688}
 
@@ -105,8 +146,9 @@ def boundary_shapes(config: PointOccConfig, num_points: int) -> dict[str, list[A
 def info(
     config: PointOccConfig, num_points: int | None = None, freeze: tuple[str, ...] = ()
 ) -> dict[str, Any]:
-    """The `pointocc info --json` document: {"config", "params", "macs", "shapes"}, and with
-    `freeze` (`freeze.parse_freeze`) "learnable": the parameters left to train."""
+    """The `pointocc info --json` document: {"config", "params", "macs", "shapes"}, with
+    `freeze` (`freeze.parse_freeze`) "learnable": the parameters left to train, and for a row
+    of the paper's ablations "paper": `paper_row`."""
     n = num_points or DEFAULT_POINTS[config.task]
     with torch.device("meta"):
         model = PointOcc(config)
@@ -119,6 +161,9 @@ def info(
     if freeze:
         frozen(model, freeze)
         doc["learnable"] = {"freeze": list(freeze), "params": learnable_count(model)}
+    row = paper_row(config, freeze)
+    if row:
+        doc["paper"] = row
     return doc
 
 
@@ -139,6 +184,14 @@ def format_info(doc: dict[str, Any]) -> str:
     if "learnable" in doc:
         parts = ",".join(doc["learnable"]["freeze"])
         lines.append(f"learnable with --freeze {parts}: {doc['learnable']['params']:,}")
+    if "paper" in doc:
+        row = doc["paper"]
+        lines += [
+            f"the paper's ablation row: {row['row']}, mIoU {row['miou']} on {row['data']}",
+            f"train it: {row['train']}",
+        ]
+        for init in row.get("init", []):
+            lines.append(f"  {init['row']}: mIoU {init['miou']}: {init['train']}")
     lines += ["", "shapes at the graph boundaries:"]
     for name, shape in doc["shapes"].items():
         lines.append(f"  {name:<28} {list(shape)}")

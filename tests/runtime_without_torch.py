@@ -44,10 +44,11 @@ def main(model_dir: str) -> int:
         assert rc == 0, rc
         recordings(model_dir, pipeline, Path(tmp))
         predict(model_dir, pipeline, Path(tmp))
+        zoo(Path(tmp))
     assert "torch" not in sys.modules
     print(
         "runtime without torch: segment, infer, bench, PCD, recordings and predict (serial and on"
-        " Ray workers) work on",
+        " Ray workers) work, and infer --zoo says what it needs, on",
         model_dir,
     )
     return 0
@@ -114,6 +115,29 @@ def predict(model_dir: str, pipeline, tmp: Path) -> None:
         cli(["predict", "--model", model_dir, "--data", "synthetic:3", "--out", str(serial)]) == 0
     )
     assert (serial / "manifest.jsonl").read_bytes() == before  # nothing redone, nothing appended
+
+
+def zoo(tmp: Path) -> None:
+    """The zoo's weights are checked without torch; `infer --zoo`, which exports them once,
+    says which extra that needs in one line and writes nothing."""
+    import contextlib
+    import io
+    import os
+
+    from pointocc.cli import main as cli
+    from pointocc.zoo import zoo_model
+
+    os.environ["POINTOCC_ZOO"] = str(Path(__file__).resolve().parents[1] / "zoo")
+    os.environ["POINTOCC_CACHE"] = str(tmp / "cache")
+    assert zoo_model("nano-seg").weights.is_file()  # its sha256 checked (hashlib alone)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = cli(["infer", "--zoo", "nano-seg", "--out", str(tmp / "zoo.npy")])
+    message = err.getvalue().strip()
+    assert rc == 2, rc
+    assert "which needs the export extra (torch, onnx;" in message, message
+    assert "pip install 'pointocc[export]'" in message, message
+    assert len(message.splitlines()) == 1 and not (tmp / "zoo.npy").exists(), message
 
 
 if __name__ == "__main__":

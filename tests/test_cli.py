@@ -50,13 +50,59 @@ def test_info_shapes_cover_every_graph_boundary(capsys):
     assert shapes["segmentation.labels"] == [1000]
 
 
+@pytest.mark.parametrize(
+    "argv, row, miou",
+    [
+        (["--config", "seg"], "the final model", 77.9),
+        (["--config", "seg-t"], "TPV resolution (120, 90, 8)", 70.5),
+        (["--config", "seg-k1"], "group size K 1", 77.3),
+        (["--config", "seg", "--freeze", "ffn,attn"], "frozen ATTN and FFN", 70.8),
+    ],
+)
+def test_info_prints_a_paper_ablation_row_beside_the_counts(capsys, argv, row, miou):
+    doc = run_json(capsys, "info", *argv, "--points", "1000", "--json")
+    assert doc["paper"]["row"].startswith(row) and doc["paper"]["miou"] == miou
+    train = doc["paper"]["train"]
+    assert train.startswith(f"pointocc train --config {doc['config']['name']} --data nuscenes:")
+    assert ("--freeze attn,ffn" in train) == ("--freeze" in argv)
+    assert main(["info", *argv, "--points", "1000"]) == 0
+    text = capsys.readouterr().out
+    assert f"mIoU {miou} on nuScenes lidarseg val" in text and f"train it: {train}" in text
+
+
+def test_seg_names_the_backbone_initialisation_rows_with_their_options(capsys):
+    doc = run_json(capsys, "info", "--config", "seg", "--points", "1000", "--json")
+    init = {row["row"]: row for row in doc["paper"]["init"]}
+    assert [(r, v["miou"]) for r, v in init.items()] == [
+        ("backbone init random", 72.6),
+        ("backbone init ImageNet-1K", 77.9),
+        ("backbone init ImageNet-21K", 77.4),
+    ]
+    assert "--imagenet" not in init["backbone init random"]["train"]
+    assert init["backbone init ImageNet-1K"]["train"] == doc["paper"]["train"]
+    assert (
+        "--imagenet swin_tiny_patch4_window7_224_22k.pth"
+        in init["backbone init ImageNet-21K"]["train"]
+    )
+    frozen = run_json(
+        capsys, "info", "--config", "seg", "--freeze", "attn", "--points", "1000", "--json"
+    )
+    assert "init" not in frozen["paper"]
+
+
+def test_configs_outside_the_ablation_tables_have_no_paper_row(capsys):
+    for argv in (["--config", "nano-seg"], ["--config", "seg-k1", "--freeze", "attn"]):
+        assert "paper" not in run_json(capsys, "info", *argv, "--points", "1000", "--json")
+
+
 def test_demo_exports_runs_and_reports_parity_and_timings(capsys, tmp_path):
     doc = run_json(
         capsys, "demo", "--config", "nano-seg", "--points", "3000", "--repeats", "2",
         "--runs", "1", "--out", str(tmp_path / "model"), "--render", str(tmp_path / "demo.png"),
-        "--json",
+        "--json", "--fresh",
     )  # fmt: skip
     assert doc["parity"]["passed"] is True
+    assert doc["weights"] == {"source": "fresh", "name": "fresh random weights"}
     # a toy sweep of --points points has no ground truth: the prediction alone
     assert doc["render"]["panels"] == ["prediction, from above", "prediction, range image"]
     assert "is for nano-seg" in doc["speedup_note"] and "paper-size `seg`" in doc["speedup_note"]

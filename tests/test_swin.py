@@ -410,9 +410,9 @@ def concat_to_unfold(t: Tensor, axis: int) -> Tensor:
     return out.movedim(0, axis)
 
 
-def imagenet_state(model: Swin, timm: bool, seed: int = 3) -> tuple[dict, dict]:
-    """A synthetic ImageNet Swin state dict shaped for `model`, and the backbone tensors it must
-    load into (merge weights permuted to Unfold order)."""
+def imagenet_state(model: Swin, timm: bool, seed: int = 3, classes: int = 10) -> tuple[dict, dict]:
+    """A synthetic ImageNet Swin state dict shaped for `model` with a `classes`-way head, and the
+    backbone tensors it must load into (merge weights permuted to Unfold order)."""
     g = torch.Generator().manual_seed(seed)
     file: dict[str, Tensor] = {}
     expected: dict[str, Tensor] = {}
@@ -438,7 +438,7 @@ def imagenet_state(model: Swin, timm: bool, seed: int = 3) -> tuple[dict, dict]:
         file[k] = torch.randn(d, generator=g)
     file["norm.weight"], file["norm.bias"] = torch.randn(top, generator=g), torch.zeros(top)
     head = "head.fc" if timm else "head"
-    file[f"{head}.weight"], file[f"{head}.bias"] = torch.randn(10, top), torch.zeros(10)
+    file[f"{head}.weight"], file[f"{head}.bias"] = torch.randn(classes, top), torch.zeros(classes)
     if not timm:
         for s, depth in enumerate(CONFIG.depths):
             for j in range(1, depth, 2):
@@ -454,15 +454,16 @@ def fresh_swin() -> Swin:
 LAYOUTS = ["microsoft", "timm"]
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("layout", [*LAYOUTS, "microsoft-21k"])
 def test_imagenet_weights_load_exactly(tmp_path, layout):
     """Every stage tensor equals the file's (merge norm and reduction permuted to Unfold order);
     patch_embed_lidar, norm1..3 and the index buffers keep their values, and they are exactly the
-    keys returned as untouched."""
+    keys returned as untouched. The ImageNet-21K release (the paper's third initialisation row)
+    differs from the 1K one only in its 21,841-way head, which is not loaded."""
     timm = layout == "timm"
     model = fresh_swin()
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    file, expected = imagenet_state(model, timm)
+    file, expected = imagenet_state(model, timm, classes=21841 if "21k" in layout else 1000)
     path = tmp_path / "swin_tiny.pth"
     torch.save(file if timm else {"model": file}, path)
     untouched = load_imagenet_swin(model, str(path))

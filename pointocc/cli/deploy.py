@@ -29,7 +29,16 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from pointocc_export.exporter import export_model
     from pointocc_export.weights import build_model
 
-    config = get_config(args.config)
+    if args.zoo:
+        from ..zoo import zoo_model
+
+        if args.checkpoint:
+            raise ValueError("--zoo NAME names the weights; leave out --checkpoint")
+        zoo = zoo_model(args.zoo)
+        config, args.checkpoint = zoo.config, str(zoo.weights)
+        print(zoo.summary())
+    else:
+        config = get_config(args.config)
     if not args.checkpoint:
         print(
             f"WARNING: no --checkpoint: exporting FRESH RANDOM WEIGHTS (seed {args.seed}). "
@@ -75,6 +84,8 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     if args.occ3d and not (args.sample_token and args.lidar_calib):
         raise ValueError("--occ3d DIR needs --sample-token and --lidar-calib (the sample's "
                          "LIDAR_TOP calibrated_sensor JSON)")  # fmt: skip
+    if args.zoo:
+        args.model = str(_zoo_export(args.zoo))
     pipeline = open_pipeline(args)
     task = args.task or pipeline.config.task
     if task != pipeline.config.task:
@@ -116,6 +127,23 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         if key in doc:
             print(f"wrote {doc[key]['path'] if key != 'render' else doc[key]['png']}")
     return 0
+
+
+def _zoo_export(name: str) -> Path:
+    """The model directory of zoo model `name`: exported once into the cache, then reused."""
+    from ..zoo import exported, zoo_model
+
+    model = zoo_model(name)
+    try:  # the weights are checked against their record first
+        target = exported(model, log=lambda s: print(s, file=sys.stderr))
+    except ModuleNotFoundError as err:
+        raise ValueError(
+            f"--zoo {name} exports the zoo model once, which needs the export extra (torch, "
+            f"onnx; {err.name} is not installed here): pip install 'pointocc[export]'; or export "
+            f"it where torch is (pointocc export --zoo {name} --out DIR) and run infer --model DIR"
+        ) from None
+    print(model.summary(), file=sys.stderr)
+    return target
 
 
 def _infer_extras(args: argparse.Namespace, config, points, labels) -> dict:
@@ -245,7 +273,13 @@ def add_parsers(sub) -> None:
     names = ", ".join(PRESETS)
 
     p = sub.add_parser("export", help="export the ONNX graphs into a model directory")
-    p.add_argument("--config", required=True, help=f"preset name ({names})")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--config", help=f"preset name ({names})")
+    which.add_argument(
+        "--zoo", metavar="NAME",
+        help="a trained model of the repository's zoo/ (its config and weights, checked "
+        "against their sha256; `pointocc info --zoo` lists them)",
+    )  # fmt: skip
     p.add_argument("--checkpoint", default=None, help="weights (default: fresh, with a warning)")
     p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
     p.add_argument("--opset", type=int, default=18, help="ai.onnx opset, 18 (default) to 20")
@@ -265,7 +299,13 @@ def add_parsers(sub) -> None:
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("infer", help="run a model directory on a point file (no torch)")
-    p.add_argument("--model", required=True, help="model directory")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--model", help="model directory")
+    which.add_argument(
+        "--zoo", metavar="NAME",
+        help="a trained model of the repository's zoo/, exported once into $POINTOCC_CACHE (else "
+        "~/.cache/pointocc) and reused (the first run needs the export extra)",
+    )  # fmt: skip
     add_points(p)
     add_recording_options(p, poses=False)
     p.add_argument(

@@ -14,8 +14,10 @@ from .options import (
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    if args.freeze and (args.bag or args.model):
+    if args.freeze and (args.bag or args.model or args.zoo):
         raise ValueError("--freeze counts a config's learnable parameters: give it with --config")
+    if args.zoo:
+        return _zoo_info(args.json)
     if args.bag:
         from .recording import bag_info, format_bag_info
 
@@ -36,6 +38,24 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _zoo_info(as_json: bool) -> int:
+    """`info --zoo`: each zoo model's training, weights and held-out scores."""
+    from ..zoo import zoo_dir, zoo_model, zoo_names
+
+    models = [zoo_model(name) for name in zoo_names()]
+    if as_json:
+        print(json.dumps({"zoo": str(zoo_dir()), "models": [m.record for m in models]}, indent=2))
+        return 0
+    print(f"the model zoo in {zoo_dir()}:")
+    print(f"{'name':<10} {'trained on':<14} {'seed':>4} {'held-out mIoU':>26}  sha256")
+    for m in models:
+        scores = ", ".join(f"{100 * e['miou']:.1f}% ({e['frames']})" for e in m.record["held_out"])
+        print(f"{m.name:<10} {m.record['train_data']:<14} {m.record['seed']:>4} {scores:>26}  "
+              f"{m.sha256[:16]}")  # fmt: skip
+    print("rebuild one: python -m pointocc.zoo_build rebuild NAME --out RUN (zoo/README.md)")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ..demo import run_demo
 
@@ -43,12 +63,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    config = get_config(args.config)
+    checkpoint, weights = _demo_weights(args, config)
     doc = run_demo(
-        get_config(args.config),
+        config,
         out=args.out,
         num_points=args.points,
         seed=args.seed,
-        checkpoint=args.checkpoint,
+        checkpoint=checkpoint,
+        weights=weights,
         repeats=args.repeats,
         runs=args.runs,
         log=(lambda s: print(s, file=sys.stderr)) if args.json else print,
@@ -57,6 +80,36 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(doc, indent=2))
     return 0 if doc["parity"]["passed"] else 1
+
+
+def _demo_weights(args: argparse.Namespace, config) -> tuple[str | None, dict]:
+    """(the checkpoint to load, None for fresh weights; what they are, for the document):
+    --checkpoint, else --fresh, else the zoo's model of the config where there is one."""
+    from pathlib import Path
+
+    from ..zoo import ZooError, zoo_dir, zoo_model_for
+
+    if args.checkpoint:
+        return args.checkpoint, {"source": "checkpoint", "name": Path(args.checkpoint).name}
+    fresh = {"source": "fresh", "name": "fresh random weights"}
+    if args.fresh:
+        return None, fresh
+    try:
+        zoo_dir()
+    except ZooError as err:  # no zoo folder here (an install without the checkout)
+        print(f"no trained weights: {err}", file=sys.stderr)
+        return None, fresh
+    model = zoo_model_for(config)  # a damaged record or weights file is refused, not skipped
+    if model is None:
+        return None, fresh
+    weights = str(model.weights)  # checked against the record before anything is said
+    print(model.summary(), file=sys.stderr if args.json else sys.stdout)
+    held = model.held_out
+    return weights, {
+        "source": "zoo", "name": f"zoo {model.name}, held-out mIoU {100 * held['miou']:.1f}%",
+        "model": model.name, "sha256": model.sha256,
+        "held_out": {k: held[k] for k in ("data", "frames", "miou", "geometry_iou") if k in held},
+    }  # fmt: skip
 
 
 def _demo_render(args: argparse.Namespace) -> str | None:
@@ -87,6 +140,10 @@ def add_parsers(sub) -> None:
         help="print this model directory's card: config, weights, precision, checks, file hashes",
     )  # fmt: skip
     which.add_argument(
+        "--zoo", action="store_true",
+        help="list the trained models of the repository's zoo/: training, seed, held-out scores",
+    )  # fmt: skip
+    which.add_argument(
         "--bag", default=None, metavar="REC",
         help="list a recording's topics, types, counts, cloud layouts and transform frames",
     )  # fmt: skip
@@ -110,8 +167,21 @@ def add_parsers(sub) -> None:
     p.add_argument("--config", default="nano-occ", help=f"preset name ({names})")
     p.add_argument("--out", default=None, help="keep the model directory here (default: temp)")
     p.add_argument("--points", type=int, default=None, help="points in the generated sweep")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sweep and of fresh weights")
-    p.add_argument("--checkpoint", default=None, help="weights to load (default: fresh weights)")
+    p.add_argument(
+        "--seed", type=int, default=0,
+        help="seed of the scene (a held-out one: no zoo model was trained on it) and of fresh "
+        "weights",
+    )  # fmt: skip
+    weights = p.add_mutually_exclusive_group()
+    weights.add_argument(
+        "--checkpoint", default=None,
+        help="weights to load (default: the zoo's trained model of --config where the zoo has "
+        "one, else fresh weights)",
+    )  # fmt: skip
+    weights.add_argument(
+        "--fresh", action="store_true",
+        help="fresh random weights, even where the zoo has trained ones (the labels are noise)",
+    )  # fmt: skip
     p.add_argument("--repeats", type=int, default=3, help="onnxruntime runs for determinism")
     p.add_argument("--runs", type=int, default=3, help="timed runs")
     p.add_argument("--threads", type=threads_arg, default=None, help="torch intra-op threads")
