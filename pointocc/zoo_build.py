@@ -134,10 +134,12 @@ def add(
         entry = held_out_scores(weights, data)
         log(f"  {data}: mIoU {100 * entry['miou']:.2f}%")
         held_out.append(entry)
-    state = torch.load(weights, map_location="cpu", weights_only=True)["state_dict"]
+    from .model import load_checkpoint
+
+    parameters = sum(p.numel() for p in load_checkpoint(str(weights)).parameters())  # no buffers
     record = {
         "name": name, "config": args.config, "weights": weights.name, "sha256": sha,
-        "bytes": weights.stat().st_size, "parameters": sum(v.numel() for v in state.values()),
+        "bytes": weights.stat().st_size, "parameters": parameters,
         "train_data": args.data, "seed": args.seed, "train_argv": list(train_argv),
         "command": f"OMP_NUM_THREADS={threads} pointocc train {shlex.join(train_argv)} --out RUN",
         "pack": f"python -m pointocc.zoo_build pack RUN/last.pt RUN/{name}.pt",

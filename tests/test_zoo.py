@@ -39,9 +39,9 @@ def test_a_record_matches_its_weights_and_loads_strictly(name):
     assert model.weights.stat().st_size == record["bytes"]  # .weights checks the sha256
     payload = torch.load(model.weights, map_location="cpu", weights_only=True)
     assert set(payload) == {"state_dict", "config"}  # weights only: no optimiser state
-    assert sum(v.numel() for v in payload["state_dict"].values()) == record["parameters"]
     loaded = model.load()  # strict
     assert loaded.config == model.config
+    assert sum(p.numel() for p in loaded.parameters()) == record["parameters"]  # not the buffers
     assert record["train_data"].startswith("synthetic:")  # generated scenes only
     assert f"--seed {record['seed']}" in record["command"]
     assert [e["data"] for e in record["held_out"]] == ["synthetic:8", "synthetic:32"]
