@@ -30,7 +30,7 @@ ZOO_ENV = "POINTOCC_ZOO"
 #: The environment variable naming the folder `exported` keeps zoo models' exports in (default
 #: $XDG_CACHE_HOME/pointocc, else ~/.cache/pointocc).
 CACHE_ENV = "POINTOCC_CACHE"
-#: Fields every record holds (zoo_build.write_record writes them).
+#: Fields every record holds (`zoo_build.add` writes them).
 RECORD_FIELDS = {
     "name": str, "config": str, "weights": str, "sha256": str, "bytes": int, "seed": int,
     "train_data": str, "train_argv": list, "command": str, "torch": str, "numpy": str,

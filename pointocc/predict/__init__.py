@@ -16,6 +16,7 @@ torch-free: it needs the runtime, the data sources, and Ray for `workers` > 0.
 
 from __future__ import annotations
 
+import statistics
 import time
 from collections import deque
 from collections.abc import Callable
@@ -183,8 +184,6 @@ class _Run:
         frames_per_s (predicted frames over the time after start-up), median_frame_seconds
         (a worker's own time per frame), median_engine_ms (the rest of a frame's round trip:
         scheduling and transport), out, model (fingerprint id)}."""
-        import statistics
-
         loop = self.t_last - self.t_first
         return {
             "frames": self.count,
@@ -196,14 +195,14 @@ class _Run:
             "seconds": round(total, 3),
             "startup_seconds": round(startup, 3),
             "frames_per_s": round(self.predicted / loop, 4) if self.predicted and loop else None,
-            "median_frame_seconds": _median(self.frame_seconds, statistics),
-            "median_engine_ms": _median([1e3 * s for s in self.overheads], statistics),
+            "median_frame_seconds": _median(self.frame_seconds),
+            "median_engine_ms": _median([1e3 * s for s in self.overheads]),
             "out": str(self.manifest.folder),
             "model": self.manifest.header["model"]["id"],
         }
 
 
-def _median(values, statistics):
+def _median(values: list[float]) -> float | None:
     return round(statistics.median(values), 4) if values else None
 
 
